@@ -16,6 +16,8 @@ BENCHMARKS = {
     "formation": ("bench.bench_formation", "the paper's Table 1 formation on the emulator plant"),
     "control": ("bench.bench_control", "control tick cost against cluster size"),
     "gcs": ("bench.bench_gcs", "the central loop flying emulated vehicles over UDP"),
+    "avoidance": ("bench.bench_avoidance", "the paper's collision-avoidance campaign, methods side by side"),
+    "api": ("bench.bench_api", "reads and mission submissions against the running stack"),
 }
 
 
@@ -25,6 +27,10 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("sim", help="run simulated PX4 quadrotors (MAVLink over UDP)")
     gcs = sub.add_parser("gcs", help="fly running vehicles: status, group commands, formation flight")
+    serve = sub.add_parser("serve", help="the REST API and the GCS (connects to running vehicles)")
+    up = sub.add_parser("up", help="the whole stack: simulated fleet + GCS + API (what `make run` starts)")
+    officer = sub.add_parser("officer", help="officers and their tokens")
+    evaluate = sub.add_parser("evaluate", help="evaluate measurements from a file")
     bench = sub.add_parser("bench", help="benchmarks (each prints one JSON object last)")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
 
@@ -37,6 +43,16 @@ def main(argv: list[str] | None = None) -> int:
         from gcs import cli as gcs_cli
 
         gcs_cli.add_arguments(gcs)
+    if command in ("serve", "up", "officer"):
+        from api import serve as serve_cli
+
+        {"serve": serve_cli.add_serve_arguments, "up": serve_cli.add_up_arguments,
+         "officer": serve_cli.add_officer_arguments}[command]({"serve": serve, "up": up, "officer": officer}[command])
+    if command == "evaluate":
+        from mission import evaluate_cli
+
+        evaluate_sub = evaluate.add_subparsers(dest="what", required=True)
+        evaluate_cli.add_arguments(evaluate_sub.add_parser("water", help="water quality of samples in a CSV file"))
     modules = {}
     for name, (module, help_text) in BENCHMARKS.items():
         p = bench_sub.add_parser(name, help=help_text)
@@ -49,6 +65,14 @@ def main(argv: list[str] | None = None) -> int:
         return sim_cli.run(args)
     if args.command == "gcs":
         return gcs_cli.run(args)
+    if args.command == "serve":
+        return serve_cli.run_serve(args)
+    if args.command == "up":
+        return serve_cli.run_up(args)
+    if args.command == "officer":
+        return serve_cli.run_officer(args)
+    if args.command == "evaluate":
+        return evaluate_cli.run(args)
     if args.command == "bench":
         return modules[args.bench].run(args)
     parser.error("unknown command")

@@ -33,6 +33,11 @@ log = logging.getLogger("gcs")
 FORCE_MAGIC = 21196
 
 
+def _degE7(deg: float) -> int:
+    """Degrees to the wire's degE7; no position (NaN) is 0, as PX4 reads it (e.g. a takeoff 'here')."""
+    return 0 if math.isnan(deg) else int(round(deg * 1e7))
+
+
 @dataclass(frozen=True)
 class MissionItem:
     """A MISSION_ITEM_INT as the GCS builds it (lat/lon in degrees here, degE7 on the wire)."""
@@ -51,8 +56,7 @@ class MissionItem:
     def wire(self, seq: int, target: int, mission_type: int) -> M.MAVLink_message:
         return M.MAVLink_mission_item_int_message(
             target, 1, seq, self.frame, self.command, int(seq == 0), self.autocontinue, self.param1, self.param2,
-            self.param3, self.param4, int(round(self.lat_deg * 1e7)), int(round(self.lon_deg * 1e7)), self.alt_m,
-            mission_type)
+            self.param3, self.param4, _degE7(self.lat_deg), _degE7(self.lon_deg), self.alt_m, mission_type)
 
     @classmethod
     def from_wire(cls, m) -> MissionItem:

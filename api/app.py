@@ -1,0 +1,231 @@
+"""The REST API under /api/v1 (OpenAPI at /docs).
+
+Every endpoint but /healthz needs a bearer token; commands and mission changes need the
+commander role. Client errors answer 4xx with {"detail": "<what is wrong>"}; a 500 is a bug.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from contextlib import asynccontextmanager
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
+
+from mission.plan import qgc_plan
+from mission.spec import MissionSpec
+
+from .auth import AuthError, Principal, authenticate
+from .service import FLEET_ACTIONS, Service, ServiceError, ServiceSettings
+
+
+class FleetCommand(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    action: Literal["arm", "disarm", "takeoff", "land", "rtl", "hold", "formation"]
+    vehicles: list[Annotated[int, Field(ge=1, le=250)]] = Field(..., min_length=1)
+    altitude_m: float | None = Field(None, ge=2.0, le=120.0, description="takeoff / formation altitude")
+    shape: Literal["line", "wedge", "column", "circle", "grid"] = "wedge"
+    spacing_m: float = Field(8.0, ge=3.0, le=50.0)
+    heading_deg: float = Field(0.0, ge=-360.0, le=360.0)
+    speed_mps: float = Field(3.0, ge=0.0, le=12.0)
+    duration_s: float = Field(30.0, gt=0.0, le=3600.0)
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        if err.get("type") == "json_invalid":
+            return f"malformed JSON: {err.get('ctx', {}).get('error', err.get('msg'))}"
+        loc = ".".join(str(x) for x in err.get("loc", ()) if x not in ("body",))
+        # the discriminated union puts the mission type into the location; keep it, it helps
+        parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+    return "; ".join(parts) or "invalid request"
+
+
+def principal(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
+    with request.app.state.service.sessions() as s:
+        return authenticate(s, authorization)
+
+
+def commander(who: Annotated[Principal, Depends(principal)]) -> Principal:
+    if not who.may_command:
+        raise AuthError(403, f"officer {who.name!r} is an observer: commanding needs the commander role")
+    return who
+
+
+Observer = Annotated[Principal, Depends(principal)]
+Commander = Annotated[Principal, Depends(commander)]
+
+
+def create_app(settings: ServiceSettings, service: Service | None = None) -> FastAPI:
+    svc = service or Service(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await svc.start()
+        try:
+            yield
+        finally:
+            await svc.stop()
+
+    app = FastAPI(title="uav-cluster", version="0.1.0", lifespan=lifespan,
+                  description="One officer commands a cluster of quadrotors: missions, fleet commands, results.")
+    app.state.service = svc
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_request: Request, exc: ServiceError):
+        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(AuthError)
+    async def _auth_error(_request: Request, exc: AuthError):
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_request: Request, exc: RequestValidationError):
+        msg = _validation_message(exc)
+        return JSONResponse({"detail": msg}, status_code=400 if msg.startswith("malformed JSON") else 422)
+
+    @app.middleware("http")
+    async def _measure(request: Request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        svc.metrics.requests.labels(request.method, path, str(response.status_code)).inc()
+        svc.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+        return response
+
+    v1 = APIRouter(prefix="/api/v1")
+
+    @app.get("/healthz", tags=["system"])
+    async def healthz() -> dict:
+        vehicles = svc.gcs.vehicles()
+        now = svc.gcs.now()
+        return {"status": "ok", "vehicles": len(vehicles),
+                "vehicles_connected": sum(1 for v in vehicles if now - v.last_heard_s < 3.0),
+                "vehicles_ready": sum(1 for v in vehicles if now - v.last_heard_s < 3.0 and v.healthy
+                                      and v.home_lat_deg == v.home_lat_deg),
+                "missions_active": len(svc.running)}
+
+    @app.get("/metrics", tags=["system"])
+    async def metrics(_who: Observer) -> Response:
+        now = svc.gcs.now()
+        svc.metrics.vehicles.set(sum(1 for v in svc.gcs.vehicles() if now - v.last_heard_s < 3.0))
+        svc.metrics.missions_active.set(len(svc.running))
+        return Response(svc.metrics.render(), media_type="text/plain; version=0.0.4")
+
+    # -- missions ----------------------------------------------------------------------------------
+    @v1.post("/missions", status_code=201, tags=["missions"])
+    async def create_mission(spec: Annotated[MissionSpec, Field(discriminator="type")], who: Commander) -> dict:
+        return svc.submit(spec, who, asyncio.get_running_loop().time())
+
+    @v1.get("/missions", tags=["missions"])
+    def list_missions(_who: Observer, status: str | None = None, type: str | None = None,
+                      limit: Annotated[int, Query(ge=1, le=500)] = 50,
+                      offset: Annotated[int, Query(ge=0)] = 0) -> list[dict]:
+        return svc.list_missions(status, type, limit, offset)
+
+    @v1.get("/missions/{mission_id}", tags=["missions"])
+    def get_mission(mission_id: int, _who: Observer) -> dict:
+        return svc.mission_dict(mission_id)
+
+    @v1.post("/missions/{mission_id}/abort", tags=["missions"])
+    async def abort_mission(mission_id: int, who: Commander) -> dict:
+        return await svc.abort(mission_id, who)
+
+    @v1.post("/missions/{mission_id}/resume", tags=["missions"])
+    async def resume_mission(mission_id: int, who: Commander) -> dict:
+        return await svc.resume(mission_id, who, asyncio.get_running_loop().time())
+
+    @v1.get("/missions/{mission_id}/result", tags=["results"])
+    def mission_result(mission_id: int, _who: Observer) -> dict:
+        return svc.result(mission_id)
+
+    @v1.get("/missions/{mission_id}/result/map.png", tags=["results"])
+    def mission_map(mission_id: int, _who: Observer) -> Response:
+        media, data = svc.artifact(mission_id, "map.png")
+        return Response(data, media_type=media)
+
+    @v1.get("/missions/{mission_id}/result.geojson", tags=["results"])
+    def mission_geojson(mission_id: int, _who: Observer) -> Response:
+        media, data = svc.artifact(mission_id, "result.geojson")
+        return Response(data, media_type=media)
+
+    @v1.get("/missions/{mission_id}/plan", tags=["missions"])
+    def mission_plan(mission_id: int, _who: Observer, vehicle: int | None = None) -> Response:
+        plan = svc.plan(mission_id)
+        if vehicle is not None:
+            if vehicle not in plan.sysids:
+                raise ServiceError(404, f"vehicle {vehicle} does not fly mission {mission_id} "
+                                        f"(its vehicles: {', '.join(map(str, plan.sysids))})")
+            body = qgc_plan(plan.leg(vehicle), plan.frame)
+            return Response(json.dumps(body, indent=2), media_type="application/json", headers={
+                "Content-Disposition": f'attachment; filename="mission{mission_id}-vehicle{vehicle}.plan"'})
+        body = {"mission": mission_id, "vehicles": {str(leg.sysid): qgc_plan(leg, plan.frame) for leg in plan.legs}}
+        return JSONResponse(body)
+
+    @v1.get("/dust/comparison", tags=["results"])
+    def dust_comparison(before: int, after: int, _who: Observer) -> dict:
+        return svc.dust_comparison(before, after).result
+
+    @v1.get("/dust/comparison.png", tags=["results"])
+    def dust_comparison_png(before: int, after: int, _who: Observer) -> Response:
+        media, data = svc.dust_comparison(before, after).artifacts["map.png"]
+        return Response(data, media_type=media)
+
+    @v1.get("/watersheds/{name}/evaluation", tags=["results"])
+    def watershed_evaluation(name: str, _who: Observer) -> dict:
+        return svc.watershed(name)
+
+    # -- fleet -------------------------------------------------------------------------------------
+    @v1.get("/vehicles", tags=["fleet"])
+    async def list_vehicles(_who: Observer) -> list[dict]:
+        return svc.vehicles()
+
+    @v1.get("/vehicles/{vehicle_id}", tags=["fleet"])
+    async def get_vehicle(vehicle_id: int, _who: Observer) -> dict:
+        return svc.vehicle_snapshot(vehicle_id)
+
+    @v1.post("/fleet/commands", tags=["fleet"])
+    async def fleet_command(cmd: FleetCommand, who: Commander) -> dict[str, Any]:
+        assert cmd.action in FLEET_ACTIONS
+        params = cmd.model_dump(exclude={"action", "vehicles"})
+        if cmd.action != "formation":
+            params = {"altitude_m": cmd.altitude_m} if cmd.action == "takeoff" else {}
+        outcomes = await svc.fleet_command(cmd.action, cmd.vehicles, who, **params)
+        return {"action": cmd.action, "outcomes": {str(s): o for s, o in outcomes.items()}}
+
+    @v1.get("/audit", tags=["system"])
+    def audit(_who: Commander, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+        return svc.audit_log(limit)
+
+    @v1.websocket("/telemetry")
+    async def telemetry(ws: WebSocket, token: str | None = None, rate_hz: float = 2.0):
+        header = ws.headers.get("authorization") or (f"Bearer {token}" if token else None)
+        try:
+            with svc.sessions() as s:
+                authenticate(s, header)
+        except AuthError as exc:
+            await ws.close(code=1008, reason=exc.message)
+            return
+        await ws.accept()
+        rate = min(max(rate_hz, 0.2), 20.0)
+        try:
+            while True:
+                await ws.send_json({"time_s": svc.gcs.now(), "vehicles": svc.vehicles(),
+                                    "missions": [{"id": mid, "progress": run.recorder.fraction}
+                                                 for mid, run in svc.running.items()]})
+                await asyncio.sleep(1.0 / rate)
+        except (WebSocketDisconnect, RuntimeError):
+            return
+
+    app.include_router(v1)
+    return app
+

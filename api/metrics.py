@@ -1,0 +1,24 @@
+"""Prometheus metrics of one service instance (its own registry, so tests can run several)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+
+class Metrics:
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry()
+        self.requests = Counter("uavc_http_requests", "HTTP requests", ["method", "route", "status"], registry=r)
+        self.latency = Histogram("uavc_http_request_seconds", "HTTP request latency", ["route"], registry=r,
+                                 buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5))
+        self.missions_created = Counter("uavc_missions_created", "missions accepted", ["type"], registry=r)
+        self.missions_rejected = Counter("uavc_missions_rejected", "missions rejected by validation", registry=r)
+        self.missions_finished = Counter("uavc_missions_finished", "missions finished", ["type", "status"],
+                                         registry=r)
+        self.samples = Counter("uavc_samples_stored", "payload samples and track points stored", registry=r)
+        self.commands = Counter("uavc_fleet_commands", "fleet commands", ["action"], registry=r)
+        self.vehicles = Gauge("uavc_vehicles_connected", "vehicles heard in the last 3 s", registry=r)
+        self.missions_active = Gauge("uavc_missions_active", "missions in flight", registry=r)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

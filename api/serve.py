@@ -1,0 +1,150 @@
+"""`uavcluster serve` (the API + GCS), `uavcluster up` (the whole stack) and `uavcluster officer`.
+
+`up` is what `make run` calls: it launches the simulated fleet as a separate process (the one
+place the api package starts the emulator, as DESIGN.md allows), creates a commander token,
+prints how to use it, and serves the API until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from .db import DEFAULT_DB_URL
+
+DEFAULT_PORT = 8000
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError("expected LAT,LON,ALT") from exc
+    return lat, lon, alt
+
+
+def add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT)
+    p.add_argument("--db", default=os.environ.get("UAVCLUSTER_DB", DEFAULT_DB_URL),
+                   help="SQLAlchemy URL (default sqlite:///uavcluster.db; postgresql+psycopg://... works too)")
+    p.add_argument("--connect", action="append", default=None, metavar="URL",
+                   help="MAVLink link(s) to the vehicles (default udpin://0.0.0.0:14550)")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="vehicle seconds per wall second (match the emulator's --speedup)")
+    p.add_argument("--origin", type=_origin, default=None,
+                   help="fleet frame origin LAT,LON,ALT (default: home of the lowest vehicle id)")
+    p.add_argument("--log-level", default="warning")
+
+
+def add_up_arguments(p: argparse.ArgumentParser) -> None:
+    add_serve_arguments(p)
+    p.add_argument("--vehicles", type=int, default=5)
+    p.add_argument("--world", default="demo")
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--gcs-port", type=int, default=14550)
+    p.add_argument("--officer", default="commander", help="name of the officer whose token is printed")
+
+
+def add_officer_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="officer_action", required=True)
+    add = sub.add_parser("add", help="create an officer (or renew its token) and print the token")
+    add.add_argument("name")
+    add.add_argument("--role", choices=("commander", "observer"), required=True)
+    revoke = sub.add_parser("revoke", help="revoke an officer's token")
+    revoke.add_argument("name")
+    sub.add_parser("list", help="list officers")
+    for q in (add, revoke, sub.choices["list"]):
+        q.add_argument("--db", default=os.environ.get("UAVCLUSTER_DB", DEFAULT_DB_URL))
+
+
+def _settings(args: argparse.Namespace):
+    from .service import ServiceSettings
+
+    return ServiceSettings(db_url=args.db, gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
+                           time_scale=args.time_scale, origin=args.origin)
+
+
+def _uvicorn(args: argparse.Namespace, settings) -> int:
+    import uvicorn
+
+    from .app import create_app
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                access_log=False)
+    return 0
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MAVLINK20", "1")
+    return _uvicorn(args, _settings(args))
+
+
+def run_officer(args: argparse.Namespace) -> int:
+    from sqlalchemy import select
+
+    from .auth import add_officer, revoke_officer
+    from .db import Officer, make_engine, session_factory
+
+    engine = make_engine(args.db)
+    with session_factory(engine)() as s:
+        if args.officer_action == "add":
+            try:
+                token = add_officer(s, args.name, args.role)
+            except ValueError as exc:
+                print(f"uavcluster officer: {exc}", file=sys.stderr)
+                return 2
+            print(token)
+        elif args.officer_action == "revoke":
+            if not revoke_officer(s, args.name):
+                print(f"uavcluster officer: no officer {args.name!r}", file=sys.stderr)
+                return 1
+            print(f"revoked {args.name}")
+        else:
+            for o in s.scalars(select(Officer).order_by(Officer.name)):
+                print(f"{o.name}\t{o.role}\t{'revoked' if o.revoked else 'active'}\t{o.created_at:%Y-%m-%d %H:%M}")
+    engine.dispose()
+    return 0
+
+
+def run_up(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MAVLINK20", "1")
+    from .auth import add_officer
+    from .db import make_engine, session_factory
+
+    args.connect = args.connect or [f"udpin://0.0.0.0:{args.gcs_port}"]
+    if args.time_scale == 1.0 and args.speedup != 1.0:
+        args.time_scale = args.speedup
+    engine = make_engine(args.db)
+    with session_factory(engine)() as s:
+        token = add_officer(s, args.officer, "commander")
+    engine.dispose()
+    sim_cmd = [sys.executable, "-m", "autopilot_sim", "--vehicles", str(args.vehicles), "--world", args.world,
+               "--speedup", str(args.speedup), "--gcs-port", str(args.gcs_port), "--quiet"]
+    sim = subprocess.Popen(sim_cmd, cwd=Path(__file__).resolve().parent.parent)
+    base = f"http://{args.host}:{args.port}"
+    print(f"""
+uav-cluster is starting: {args.vehicles} simulated quadrotors (world {args.world!r}), GCS on UDP {args.gcs_port},
+API on {base} (OpenAPI: {base}/docs), database {args.db}.
+
+Token of officer {args.officer!r} (commander):
+  export TOKEN={token}
+
+First mission (a PM2.5 survey of the demo area, before sprinkling):
+  curl -s -X POST {base}/api/v1/missions -H "Authorization: Bearer $TOKEN" \\
+       -H 'Content-Type: application/json' -d @examples/dust_before.json
+""", flush=True)
+    try:
+        return _uvicorn(args, _settings(args))
+    finally:
+        sim.send_signal(signal.SIGTERM)
+        try:
+            sim.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()

@@ -1,0 +1,540 @@
+"""The service behind the HTTP layer: the GCS connection, missions in flight, persistence, audit.
+
+One asyncio loop runs the GroundControl, every mission task and the HTTP handlers. Database
+writes are small and batched (samples are flushed twice a second), so they run inline.
+A restart marks whatever was in flight as interrupted; `resume` picks each vehicle up at the last
+waypoint it reached, with every sample already stored kept.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from gcs.control.consensus import Leader, Limits
+from gcs.errors import GcsError
+from gcs.formation_flight import FormationFlight, FormationPlan
+from gcs.frames import FleetFrame
+from gcs.ground_control import GroundControl
+from mission.errors import MissionError, MissionValidationError
+from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
+from mission.executor import MissionExecutor, SampleRecord
+from mission.plan import MissionPlan
+from mission.planner import FleetView, MissionLimits, plan_mission
+from mission.spec import DustSpec, PatrolSpec, WaterSpec
+
+from .auth import Principal
+from .db import Artifact, AuditEntry, Mission, MissionResult, Sample, make_engine, session_factory, utcnow
+from .metrics import Metrics
+
+log = logging.getLogger("api")
+ACTIVE = ("queued", "planning", "flying", "evaluating")
+FLUSH_PERIOD_S = 0.5
+FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
+
+
+class ServiceError(Exception):
+    """An error the client caused; status is the HTTP status to answer with."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status, self.message = status, message
+
+
+@dataclass
+class ServiceSettings:
+    db_url: str = "sqlite:///uavcluster.db"
+    gcs_urls: list[str] = field(default_factory=lambda: ["udpin://0.0.0.0:14550"])
+    time_scale: float = 1.0  # vehicle seconds per wall second (the emulator's --speedup)
+    origin: tuple[float, float, float] | None = None  # fleet frame; default: home of the lowest sysid
+    limits: MissionLimits = field(default_factory=MissionLimits)
+
+
+class DbRecorder:
+    """Collects a mission's samples and progress; the service flushes them to the database."""
+
+    def __init__(self, mission_id: int):
+        self.mission_id = mission_id
+        self.pending: list[SampleRecord] = []
+        self.fraction = 0.0
+        self.vehicle_progress: dict[str, int] = {}
+        self.first_sample_at: float | None = None
+
+    def sample(self, record: SampleRecord) -> None:
+        self.pending.append(record)
+
+    def progress(self, fraction: float, vehicle_progress: dict[str, int]) -> None:
+        self.fraction = float(min(max(fraction, 0.0), 1.0))
+        self.vehicle_progress = dict(vehicle_progress)
+
+
+@dataclass
+class RunningMission:
+    mission_id: int
+    sysids: list[int]
+    recorder: DbRecorder
+    executor: MissionExecutor
+    task: asyncio.Task | None = None
+
+
+class Service:
+    def __init__(self, settings: ServiceSettings, gcs: GroundControl | None = None):
+        self.settings = settings
+        self.engine = make_engine(settings.db_url)
+        self.sessions = session_factory(self.engine)
+        self.gcs = gcs or GroundControl()
+        self.metrics = Metrics()
+        self.running: dict[int, RunningMission] = {}
+        self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
+        self._frame: FleetFrame | None = None
+        self._flusher: asyncio.Task | None = None
+        self.first_setpoint_ms: dict[int, float] = {}  # mission id -> submit-to-first-setpoint
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    async def start(self) -> None:
+        self.recover()
+        for k, url in enumerate(self.settings.gcs_urls):
+            await self.gcs.connect(url, name=f"link{k}")
+        self._flusher = asyncio.create_task(self._flush_loop())
+
+    async def stop(self) -> None:
+        for run in list(self.running.values()):
+            if run.task:
+                run.task.cancel()
+        for run in list(self.running.values()):
+            if run.task:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await run.task
+        if self._flusher:
+            self._flusher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._flusher
+        self.flush()
+        await self.gcs.close()
+        self.engine.dispose()
+
+    def recover(self) -> int:
+        """Missions the previous process left in flight are interrupted (their samples are kept)."""
+        with self.sessions() as s:
+            stale = s.scalars(select(Mission).where(Mission.status.in_(ACTIVE))).all()
+            for m in stale:
+                m.message = f"the service stopped while the mission was {m.status}; resume or abort it"
+                m.status = "interrupted"
+            s.commit()
+            return len(stale)
+
+    # -- fleet -------------------------------------------------------------------------------------
+    def busy(self) -> dict[int, int]:
+        out = {s: run.mission_id for run in self.running.values() for s in run.sysids}
+        out.update({s: 0 for s in self.formations})
+        return out
+
+    def fleet_view(self) -> FleetView:
+        return FleetView({v.sysid: v for v in self.gcs.vehicles()}, self.busy(), self.gcs.now())
+
+    def frame(self) -> FleetFrame:
+        if self._frame is None:
+            if self.settings.origin is not None:
+                self._frame = FleetFrame(*self.settings.origin)
+            else:
+                homed = [v for v in self.gcs.vehicles() if not math.isnan(v.home_lat_deg)]
+                if not homed:
+                    raise ServiceError(503, "no vehicle has reported a home position yet: the fleet frame is unknown")
+                self._frame = FleetFrame.at_home_of(min(homed, key=lambda v: v.sysid))
+        return self._frame
+
+    def vehicle_snapshot(self, sysid: int) -> dict:
+        v = self.gcs.state.vehicle(sysid)
+        if v is None:
+            known = ", ".join(str(s) for s in sorted(x.sysid for x in self.gcs.vehicles())) or "none"
+            raise ServiceError(404, f"unknown vehicle {sysid} (known: {known})")
+        snap = _json_safe(v.snapshot())
+        snap["last_heard_age_s"] = round(self.gcs.now() - v.last_heard_s, 3)
+        snap["mission_id"] = self.busy().get(sysid)
+        return snap
+
+    def vehicles(self) -> list[dict]:
+        return [self.vehicle_snapshot(v.sysid) for v in sorted(self.gcs.vehicles(), key=lambda v: v.sysid)]
+
+    # -- audit -------------------------------------------------------------------------------------
+    def audit(self, who: Principal | str, action: str, target: str, detail: dict, outcome: str) -> None:
+        with self.sessions() as s:
+            s.add(AuditEntry(officer=who if isinstance(who, str) else who.name, action=action, target=target,
+                             detail=_json_safe(detail), outcome=outcome))
+            s.commit()
+
+    # -- missions ----------------------------------------------------------------------------------
+    def submit(self, spec: PatrolSpec | DustSpec | WaterSpec, who: Principal, submitted_at: float) -> dict:
+        body = spec.model_dump(mode="json")
+        try:
+            if isinstance(spec, DustSpec) and spec.compare_with is not None:
+                self._check_comparable(spec.compare_with)
+            plan = plan_mission(spec, self.fleet_view(), self.frame(), self.settings.limits)
+        except MissionValidationError as exc:
+            self.audit(who, "mission.create", spec.type, body, f"rejected: {exc}")
+            self.metrics.missions_rejected.inc()
+            raise ServiceError(422, str(exc)) from exc
+        with self.sessions() as s:
+            m = Mission(kind=spec.type, owner=who.name, status="queued", spec=body, plan=plan.to_dict(),
+                        vehicle_progress={})
+            s.add(m)
+            s.commit()
+            mission_id = m.id
+        self.audit(who, "mission.create", f"mission/{mission_id}", body, "accepted")
+        self.metrics.missions_created.labels(spec.type).inc()
+        self._launch(mission_id, plan, spec, resume_from=None, submitted_at=submitted_at)
+        return self.mission_dict(mission_id)
+
+    def _check_comparable(self, before_id: int) -> None:
+        with self.sessions() as s:
+            m = s.get(Mission, before_id)
+            if m is None:
+                raise MissionValidationError(f"compare_with: no mission {before_id}")
+            if m.kind != "dust_monitoring" or m.spec.get("phase") != "before":
+                raise MissionValidationError(f"compare_with: mission {before_id} is not a 'before' dust survey")
+
+    def _launch(self, mission_id: int, plan: MissionPlan, spec, resume_from: dict | None,
+                submitted_at: float) -> None:
+        recorder = DbRecorder(mission_id)
+        loop = asyncio.get_running_loop()
+
+        def on_flying() -> None:
+            self.first_setpoint_ms.setdefault(mission_id, (loop.time() - submitted_at) * 1e3)
+            self._set_status(mission_id, "flying", started=True)
+
+        executor = MissionExecutor(self.gcs, plan, recorder, time_scale=self.settings.time_scale,
+                                   phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
+                                   resume_from=resume_from, on_flying=on_flying)
+        run = RunningMission(mission_id, plan.sysids, recorder, executor)
+        self.running[mission_id] = run
+        run.task = asyncio.create_task(self._run(run, plan))
+
+    async def _run(self, run: RunningMission, plan: MissionPlan) -> None:
+        mid = run.mission_id
+        try:
+            self._set_status(mid, "planning")
+            outcome = await run.executor.run()
+            self.flush()
+            if not outcome.completed:
+                raise MissionError("; ".join(outcome.lost.values()) or "no vehicle completed its work")
+            self._set_status(mid, "evaluating", progress=1.0)
+            evaluation = self._evaluate(mid, plan)
+            self._store_result(mid, evaluation)
+            note = "" if not outcome.lost else "partial: " + "; ".join(outcome.lost.values())
+            self._set_status(mid, "done", message=note, finished=True)
+            self.metrics.missions_finished.labels(plan.kind, "done").inc()
+        except asyncio.CancelledError:
+            self.flush()
+            raise
+        except (MissionError, GcsError, ValueError) as exc:
+            log.warning("mission %s failed: %s", mid, exc)
+            self.flush()
+            self._set_status(mid, "failed", message=str(exc), finished=True)
+            self.metrics.missions_finished.labels(plan.kind, "failed").inc()
+            with contextlib.suppress(GcsError):
+                await self.gcs.cluster_rtl(run.sysids)
+        except Exception as exc:  # a bug: keep the service up, say so in the mission
+            log.exception("mission %s crashed", mid)
+            self.flush()
+            self._set_status(mid, "failed", message=f"internal error: {exc!r}", finished=True)
+        finally:
+            self.running.pop(mid, None)
+
+    def _evaluate(self, mission_id: int, plan: MissionPlan) -> Evaluation:
+        with self.sessions() as s:
+            m = s.get(Mission, mission_id)
+            spec = dict(m.spec)
+            samples = self._sample_arrays(s, mission_id)
+            before = None
+            if m.kind == "dust_monitoring" and spec.get("compare_with"):
+                before = self._dust_survey_of(s, int(spec["compare_with"]))
+        return evaluate_mission(plan, spec, samples, before_samples=before)
+
+    def _dust_survey_of(self, s: Session, mission_id: int) -> tuple[dict, MissionPlan, dict] | None:
+        m = s.get(Mission, mission_id)
+        if m is None or m.plan is None:
+            return None
+        return dict(m.spec), MissionPlan.from_dict(m.plan), self._sample_arrays(s, mission_id)
+
+    @staticmethod
+    def _sample_arrays(s: Session, mission_id: int) -> dict[str, np.ndarray]:
+        rows = s.execute(select(Sample.vehicle_id, Sample.time_s, Sample.name, Sample.value, Sample.north_m,
+                                Sample.east_m, Sample.down_m, Sample.site_id)
+                         .where(Sample.mission_id == mission_id).order_by(Sample.id)).all()
+        if not rows:
+            return {"vehicle": np.empty(0, int), "time_s": np.empty(0), "name": np.empty(0, dtype=object),
+                    "value": np.empty(0), "ned_m": np.empty((0, 3)), "site": np.empty(0, int)}
+        cols = list(zip(*rows, strict=True))
+        return {"vehicle": np.array(cols[0], dtype=int), "time_s": np.array(cols[1], dtype=float),
+                "name": np.array(cols[2], dtype=object), "value": np.array(cols[3], dtype=float),
+                "ned_m": np.column_stack([cols[4], cols[5], cols[6]]).astype(float),
+                "site": np.array([-1 if x is None else x for x in cols[7]], dtype=int)}
+
+    def _store_result(self, mission_id: int, ev: Evaluation) -> None:
+        with self.sessions() as s:
+            s.merge(MissionResult(mission_id=mission_id, result=_json_safe(ev.result)))
+            for name, (media_type, data) in ev.artifacts.items():
+                s.merge(Artifact(mission_id=mission_id, name=name, media_type=media_type, data=data))
+            s.commit()
+
+    def _set_status(self, mission_id: int, status: str, message: str | None = None, progress: float | None = None,
+                    started: bool = False, finished: bool = False) -> None:
+        with self.sessions() as s:
+            m = s.get(Mission, mission_id)
+            if m is None:
+                return
+            m.status = status
+            if message is not None:
+                m.message = message
+            if progress is not None:
+                m.progress = progress
+            if started and m.started_at is None:
+                m.started_at = utcnow()
+            if finished:
+                m.finished_at = utcnow()
+            s.commit()
+
+    def flush(self) -> None:
+        """Write pending samples and progress of every running mission."""
+        runs = list(self.running.values())
+        if not runs:
+            return
+        with self.sessions() as s:
+            for run in runs:
+                rec = run.recorder
+                batch, rec.pending = rec.pending, []
+                s.add_all(Sample(mission_id=rec.mission_id, vehicle_id=r.vehicle_id, time_s=r.time_s, name=r.name,
+                                 value=r.value, north_m=r.north_m, east_m=r.east_m, down_m=r.down_m,
+                                 site_id=r.site_id) for r in batch)
+                self.metrics.samples.inc(len(batch))
+                m = s.get(Mission, rec.mission_id)
+                if m is not None and m.status in ACTIVE:
+                    m.progress = rec.fraction
+                    if rec.vehicle_progress:
+                        m.vehicle_progress = dict(rec.vehicle_progress)
+            s.commit()
+
+    async def _flush_loop(self) -> None:
+        while True:
+            await asyncio.sleep(FLUSH_PERIOD_S)
+            try:
+                self.flush()
+            except Exception:  # the database hiccuped; the samples stay pending for the next flush
+                log.exception("flush failed")
+
+    async def abort(self, mission_id: int, who: Principal) -> dict:
+        m = self.mission_dict(mission_id)
+        if m["status"] not in (*ACTIVE, "interrupted"):
+            self.audit(who, "mission.abort", f"mission/{mission_id}", {}, f"refused: {m['status']}")
+            raise ServiceError(409, f"mission {mission_id} is {m['status']}; only a queued, flying or interrupted "
+                                    "mission can be aborted")
+        run = self.running.get(mission_id)
+        outcome = "aborted"
+        if run is not None and run.task is not None:
+            run.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await run.task
+            try:
+                await run.executor.abort()
+                outcome = "aborted; vehicles returning"
+            except GcsError as exc:
+                outcome = f"aborted; return failed: {exc}"
+        self._set_status(mission_id, "aborted", message=f"aborted by {who.name}", finished=True)
+        self.audit(who, "mission.abort", f"mission/{mission_id}", {}, outcome)
+        return self.mission_dict(mission_id)
+
+    async def resume(self, mission_id: int, who: Principal, submitted_at: float) -> dict:
+        with self.sessions() as s:
+            m = s.get(Mission, mission_id)
+            if m is None:
+                raise ServiceError(404, f"no mission {mission_id}")
+            if m.status != "interrupted":
+                raise ServiceError(409, f"mission {mission_id} is {m.status}; only an interrupted mission resumes")
+            plan = MissionPlan.from_dict(m.plan)
+            spec_cls = {"patrol": PatrolSpec, "dust_monitoring": DustSpec, "water_sampling": WaterSpec}[m.kind]
+            spec = spec_cls.model_validate(m.spec)
+            progress = dict(m.vehicle_progress or {})
+        view = self.fleet_view()
+        problems = [f"vehicle {s_} is busy with mission {view.busy[s_]}" for s_ in plan.sysids if s_ in view.busy]
+        problems += [f"vehicle {s_} is not connected" for s_ in plan.sysids if s_ not in view.vehicles]
+        if problems:
+            self.audit(who, "mission.resume", f"mission/{mission_id}", {}, "refused: " + "; ".join(problems))
+            raise ServiceError(409, "cannot resume: " + "; ".join(problems))
+        self._set_status(mission_id, "queued", message="resumed")
+        self.audit(who, "mission.resume", f"mission/{mission_id}", {"from": progress}, "resumed")
+        self._launch(mission_id, plan, spec, resume_from=progress, submitted_at=submitted_at)
+        return self.mission_dict(mission_id)
+
+    def mission_dict(self, mission_id: int) -> dict:
+        with self.sessions() as s:
+            m = s.get(Mission, mission_id)
+            if m is None:
+                raise ServiceError(404, f"no mission {mission_id}")
+            count = s.scalar(select(func.count()).select_from(Sample).where(Sample.mission_id == mission_id))
+            return _mission_json(m, count)
+
+    def list_missions(self, status: str | None, kind: str | None, limit: int, offset: int) -> list[dict]:
+        with self.sessions() as s:
+            q = select(Mission).order_by(Mission.id.desc()).limit(limit).offset(offset)
+            if status:
+                q = q.where(Mission.status == status)
+            if kind:
+                q = q.where(Mission.kind == kind)
+            return [_mission_json(m, None) for m in s.scalars(q).all()]
+
+    def result(self, mission_id: int) -> dict:
+        m = self.mission_dict(mission_id)
+        with self.sessions() as s:
+            r = s.get(MissionResult, mission_id)
+            if r is None:
+                raise ServiceError(409 if m["status"] != "done" else 404,
+                                   f"mission {mission_id} has no result yet (status {m['status']})")
+            return {"mission": m, **r.result}
+
+    def artifact(self, mission_id: int, name: str) -> tuple[str, bytes]:
+        m = self.mission_dict(mission_id)
+        with self.sessions() as s:
+            a = s.get(Artifact, (mission_id, name))
+            if a is None:
+                raise ServiceError(409 if m["status"] != "done" else 404,
+                                   f"mission {mission_id} has no {name} (status {m['status']})")
+            return a.media_type, a.data
+
+    def plan(self, mission_id: int) -> MissionPlan:
+        with self.sessions() as s:
+            m = s.get(Mission, mission_id)
+            if m is None:
+                raise ServiceError(404, f"no mission {mission_id}")
+            return MissionPlan.from_dict(m.plan)
+
+    def dust_comparison(self, before_id: int, after_id: int) -> Evaluation:
+        with self.sessions() as s:
+            for mid, phase in ((before_id, "before"), (after_id, "after")):
+                m = s.get(Mission, mid)
+                if m is None:
+                    raise ServiceError(404, f"no mission {mid}")
+                if m.kind != "dust_monitoring" or m.spec.get("phase") != phase:
+                    raise ServiceError(422, f"mission {mid} is not a '{phase}' dust survey")
+                if m.status != "done":
+                    raise ServiceError(409, f"mission {mid} is {m.status}, not done")
+            after = s.get(Mission, after_id)
+            before = self._dust_survey_of(s, before_id)
+            return evaluate_mission(MissionPlan.from_dict(after.plan), dict(after.spec),
+                                    self._sample_arrays(s, after_id), before_samples=before)
+
+    def watershed(self, name: str) -> dict:
+        with self.sessions() as s:
+            missions = [m for m in s.scalars(select(Mission).where(Mission.kind == "water_sampling",
+                                                                   Mission.status == "done")).all()
+                        if m.spec.get("watershed") == name]
+            if not missions:
+                raise ServiceError(404, f"no finished water-sampling mission for watershed {name!r}")
+            per_mission = [(m.id, m.spec.get("period", "normal"), m.spec.get("waterbody", "river"),
+                            self._sample_arrays(s, m.id)) for m in missions]
+        return evaluate_watershed_samples(name, per_mission)
+
+    def audit_log(self, limit: int) -> list[dict]:
+        with self.sessions() as s:
+            rows = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)).all()
+            return [{"at": r.at.isoformat(), "officer": r.officer, "action": r.action, "target": r.target,
+                     "detail": r.detail, "outcome": r.outcome} for r in rows]
+
+    # -- fleet commands ------------------------------------------------------------------------------
+    async def fleet_command(self, action: str, sysids: Iterable[int], who: Principal, **params) -> dict[int, dict]:
+        ids = list(dict.fromkeys(int(s) for s in sysids))
+        known = {v.sysid for v in self.gcs.vehicles()}
+        unknown = [s for s in ids if s not in known]
+        if unknown:
+            raise ServiceError(404, f"unknown vehicle {', '.join(map(str, unknown))} "
+                                    f"(known: {', '.join(map(str, sorted(known))) or 'none'})")
+        if action == "formation":
+            outcomes = await self._start_formation(ids, **params)
+        else:
+            kwargs = {"alt_m": params["altitude_m"]} if action == "takeoff" and params.get("altitude_m") else {}
+            if action == "takeoff":
+                action_name = "arm_takeoff"
+            else:
+                action_name = action
+            raw = await self.gcs.group(ids, action_name, **kwargs)
+            outcomes = {s: {"ok": o.ok, "error": o.error or None} for s, o in raw.items()}
+        summary = ", ".join(f"{s}:{'ok' if o['ok'] else o['error']}" for s, o in outcomes.items())
+        self.audit(who, f"fleet.{action}", ",".join(map(str, ids)), params, summary)
+        self.metrics.commands.labels(action).inc()
+        return outcomes
+
+    async def _start_formation(self, ids: list[int], shape: str = "wedge", spacing_m: float = 8.0,
+                               heading_deg: float = 0.0, speed_mps: float = 3.0, duration_s: float = 30.0,
+                               altitude_m: float | None = None) -> dict[int, dict]:
+        from gcs.cli import formation_for
+
+        busy = self.busy()
+        out = {s: {"ok": False, "error": f"busy with mission {busy[s]}"} for s in ids if s in busy}
+        if out:
+            return {s: out.get(s, {"ok": False, "error": "not started: another vehicle is busy"}) for s in ids}
+        not_flying = [s for s in ids if not self.gcs.vehicle(s).in_air]
+        if not_flying:
+            return {s: {"ok": s not in not_flying, "error": "not flying: take off first" if s in not_flying
+                        else "not started: another vehicle is on the ground"} for s in ids}
+        frame = self.frame()
+        pos = np.array([frame.vehicle_origin(self.gcs.vehicle(s)) + self.gcs.vehicle(s).pos_ned_m for s in ids])
+        start = pos.mean(axis=0)
+        if altitude_m:
+            start[2] = -altitude_m
+        heading = math.radians(heading_deg)
+        vel = speed_mps * np.array([math.cos(heading), math.sin(heading), 0.0])
+        plan = FormationPlan(formation_for(shape, len(ids), spacing_m),
+                             lambda t: Leader(start + vel * t, vel, heading),
+                             limits=Limits(along_track_min_mps=None, speed_max_mps=max(2 * speed_mps, 5.0)))
+        flight = FormationFlight(self.gcs, ids, plan, frame, time_scale=self.settings.time_scale)
+
+        async def fly() -> None:
+            try:
+                await flight.run(duration_s / self.settings.time_scale)
+                await flight.disengage()
+            except GcsError as exc:
+                log.warning("formation %s failed: %s", ids, exc)
+            finally:
+                for s in ids:
+                    self.formations.pop(s, None)
+
+        task = asyncio.create_task(fly())
+        for s in ids:
+            self.formations[s] = task
+        return {s: {"ok": True, "error": None} for s in ids}
+
+
+def _mission_json(m: Mission, sample_count: int | None) -> dict:
+    def iso(t: dt.datetime | None) -> str | None:
+        return None if t is None else t.isoformat()
+
+    out = {"id": m.id, "type": m.kind, "owner": m.owner, "status": m.status, "progress": round(m.progress, 4),
+           "message": m.message, "vehicles": [leg["sysid"] for leg in (m.plan or {}).get("legs", [])],
+           "spec": m.spec, "vehicle_progress": m.vehicle_progress, "created_at": iso(m.created_at),
+           "started_at": iso(m.started_at), "finished_at": iso(m.finished_at)}
+    if sample_count is not None:
+        out["samples"] = sample_count
+    return out
+
+
+def _json_safe(x):
+    """NaN/inf become None (JSON has no NaN); numpy scalars become Python numbers."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

@@ -1,0 +1,300 @@
+"""Flying a MissionPlan over the GCS and recording what the UAVs measure.
+
+Survey and sampling legs are uploaded as PX4 missions and flown in AUTO.MISSION: the vehicles
+carry on if the service goes away, and the recorder learns progress from MISSION_CURRENT.
+Patrols fly in formation under the central consensus law with the safety filter
+(gcs.formation_flight), along the plan's route at the requested speed.
+
+Everything measured goes to a `Recorder` (the API persists it as it arrives), so an interrupted
+mission keeps its samples and can resume from each vehicle's last reached waypoint.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.cli import formation_for
+from gcs.control.consensus import Leader, Limits
+from gcs.errors import GcsError, ParamError
+from gcs.formation_flight import FormationFlight, FormationPlan
+from gcs.frames import FleetFrame
+from gcs.ground_control import GroundControl
+
+from .errors import MissionError
+from .plan import MissionPlan, VehicleLeg
+
+M = mavlink
+log = logging.getLogger("mission")
+WATER_INDICATORS = ("pH", "COD", "TP", "NH3N", "DO")
+# Emulator-only parameters that select the simulated world's phase/period; a real vehicle lacks
+# them and the lookup simply fails (its sensors measure the real world).
+SIM_PHASE_PARAM = {"before": ("SIM_PM25_PHASE", 0), "after": ("SIM_PM25_PHASE", 1)}
+SIM_PERIOD_PARAM = {"flood": ("SIM_WATER_PERIOD", 0), "normal": ("SIM_WATER_PERIOD", 1), "dry": ("SIM_WATER_PERIOD", 2)}
+TRACK_PERIOD_S = 0.5
+
+
+@dataclass
+class SampleRecord:
+    vehicle_id: int
+    time_s: float
+    name: str  # PM25, pH, COD, TP, NH3N, DO, TRACK, INTRUDER
+    value: float
+    north_m: float
+    east_m: float
+    down_m: float
+    site_id: int | None = None
+
+
+class Recorder(Protocol):
+    def sample(self, record: SampleRecord) -> None: ...
+    def progress(self, fraction: float, vehicle_progress: dict[str, int]) -> None: ...
+
+
+@dataclass
+class RunOutcome:
+    completed: list[int] = field(default_factory=list)  # vehicles that finished their work
+    lost: dict[int, str] = field(default_factory=dict)  # vehicle -> why its work is incomplete
+
+
+class MissionExecutor:
+    def __init__(self, gcs: GroundControl, plan: MissionPlan, recorder: Recorder, *, time_scale: float = 1.0,
+                 phase: str | None = None, period: str | None = None,
+                 resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None):
+        self.gcs, self.plan, self.recorder = gcs, plan, recorder
+        self.frame: FleetFrame = plan.frame
+        self.time_scale = max(time_scale, 1e-3)
+        self.phase, self.period = phase, period
+        self.resume_from = {int(k): int(v) for k, v in (resume_from or {}).items()}
+        self.on_flying = on_flying
+        self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
+        self._origins: dict[int, np.ndarray] = {}
+        self._pending_water: dict[int, dict] = {}
+        self._item_to_wp: dict[int, list[int]] = {}
+        self._unsubscribe: Callable[[], None] | None = None
+        self._flight: FormationFlight | None = None
+
+    # -- common -----------------------------------------------------------------------------------
+    def _fleet_pos(self, sysid: int) -> np.ndarray:
+        v = self.gcs.vehicle(sysid)
+        if sysid not in self._origins:
+            self._origins[sysid] = self.frame.vehicle_origin(v)
+        return self._origins[sysid] + v.pos_ned_m
+
+    async def _sim_hooks(self) -> None:
+        hooks = []
+        if self.phase in SIM_PHASE_PARAM:
+            hooks.append(SIM_PHASE_PARAM[self.phase])
+        if self.period in SIM_PERIOD_PARAM:
+            hooks.append(SIM_PERIOD_PARAM[self.period])
+        for sysid in self.plan.sysids:
+            for name, value in hooks:
+                with contextlib.suppress(ParamError, GcsError):
+                    await self.gcs.set_param(sysid, name, value, retries=1)
+
+    async def _set_rtl_layers(self) -> None:
+        async def one(leg: VehicleLeg) -> None:
+            await self.gcs.set_param(leg.sysid, "RTL_RETURN_ALT", float(leg.transit_alt_m))
+            await self.gcs.set_param(leg.sysid, "RTL_DESCEND_ALT", float(leg.transit_alt_m))
+        await asyncio.gather(*(one(leg) for leg in self.plan.legs))
+
+    def _on_message(self, sysid: int, msg) -> None:
+        if sysid not in self.plan.sysids or msg.get_type() != "NAMED_VALUE_FLOAT":
+            return
+        name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name.decode().rstrip("\x00")
+        try:
+            pos = self._fleet_pos(sysid)
+        except GcsError:
+            return
+        now = self.gcs.now()
+        if name == "PM25" and self.plan.kind == "dust_monitoring":
+            if self._working(sysid):
+                self.recorder.sample(SampleRecord(sysid, now, "PM25", float(msg.value), *map(float, pos)))
+        elif name == "SITE":
+            self._pending_water[sysid] = {"site": int(round(msg.value)), "pos": pos, "values": {}}
+        elif name in WATER_INDICATORS and sysid in self._pending_water:
+            pending = self._pending_water[sysid]
+            pending["values"][name] = float(msg.value)
+            if len(pending["values"]) == len(WATER_INDICATORS):
+                p = pending["pos"]
+                for k, value in pending["values"].items():
+                    self.recorder.sample(SampleRecord(sysid, now, k, value, *map(float, p), site_id=pending["site"]))
+                del self._pending_water[sysid]
+
+    def _working(self, sysid: int) -> bool:
+        """The vehicle is on its work path (past the descent to work altitude, before RTL)."""
+        v = self.gcs.vehicle(sysid)
+        wp = self._item_to_wp.get(sysid)
+        if wp is None or v.mode != "MISSION" or not 0 <= v.mission_seq < len(wp):
+            return False
+        return wp[v.mission_seq] >= 0 and v.mission_seq < len(wp) - 1
+
+    # -- survey and sampling legs (AUTO.MISSION) ----------------------------------------------------
+    async def _upload_and_start(self, legs: list[VehicleLeg]) -> None:
+        async def one(leg: VehicleLeg) -> None:
+            first = self.resume_from.get(leg.sysid, 0)
+            items = leg.items(self.frame, first_waypoint=first)
+            wp = leg.work_item_index(items)
+            self._item_to_wp[leg.sysid] = [k + first if k >= 0 else k for k in wp]
+            await self.gcs.upload_mission(leg.sysid, items)
+            v = self.gcs.vehicle(leg.sysid)
+            if not v.armed:
+                await self.gcs.arm(leg.sysid)
+            await self.gcs.set_mode(leg.sysid, "MISSION")
+        results = await asyncio.gather(*(one(leg) for leg in legs), return_exceptions=True)
+        bad = {leg.sysid: str(r) for leg, r in zip(legs, results, strict=True) if isinstance(r, BaseException)}
+        if bad:
+            why = ", ".join(f"vehicle {s}: {e}" for s, e in bad.items())
+            raise MissionError(f"could not start the mission on {why}")
+
+    async def _watch_legs(self, legs: list[VehicleLeg]) -> RunOutcome:
+        outcome = RunOutcome()
+        total_wp = sum(len(leg.waypoints_ne) for leg in self.plan.legs)
+        active = {leg.sysid: leg for leg in legs if self.resume_from.get(leg.sysid, 0) < len(leg.waypoints_ne)}
+        outcome.completed = [leg.sysid for leg in legs if leg.sysid not in active]
+        loop = asyncio.get_running_loop()
+        last_move = {s: loop.time() for s in active}
+        while active:
+            await asyncio.sleep(0.2)
+            for s, leg in list(active.items()):
+                v = self.gcs.vehicle(s)
+                wp = self._item_to_wp[s]
+                if v.mode == "MISSION" and 0 <= v.mission_seq < len(wp):
+                    done_wp = max(wp[v.mission_seq], 0) if v.mission_seq < len(wp) - 1 else len(leg.waypoints_ne)
+                    if done_wp > self.reached.get(s, 0):
+                        self.reached[s] = done_wp
+                        last_move[s] = loop.time()
+                if self.reached.get(s, 0) >= len(leg.waypoints_ne) or (
+                        v.mode in ("RTL", "LAND") and v.mission_seq >= len(wp) - 1):
+                    self.reached[s] = len(leg.waypoints_ne)
+                    outcome.completed.append(s)
+                    del active[s]
+                elif v.mode == "EMERGENCY" or (self.gcs.now() - v.last_heard_s) > 10.0:
+                    silent = self.gcs.now() - v.last_heard_s
+                    outcome.lost[s] = f"vehicle {s} lost (mode {v.mode}, last heard {silent:.0f} s ago)"
+                    del active[s]
+                elif v.mode not in ("MISSION", "TAKEOFF") and loop.time() - last_move[s] > 30.0 / self.time_scale + 5:
+                    outcome.lost[s] = f"vehicle {s} left the mission (mode {v.mode})"
+                    del active[s]
+            done = sum(self.reached.get(leg.sysid, 0) for leg in self.plan.legs)
+            self.recorder.progress(done / max(total_wp, 1), {str(k): v for k, v in self.reached.items()})
+        return outcome
+
+    async def _fly_legs(self) -> RunOutcome:
+        await self._sim_hooks()
+        await self._set_rtl_layers()
+        legs = [leg for leg in self.plan.legs if self.resume_from.get(leg.sysid, 0) < len(leg.waypoints_ne)]
+        await self._upload_and_start(legs)
+        if self.on_flying:
+            self.on_flying()
+        return await self._watch_legs(legs)
+
+    # -- patrol (formation flight) -------------------------------------------------------------------
+    def _route_reference(self, route: np.ndarray, alt_m: float, speed: float, start_s: float, wait_s: float):
+        seg = np.diff(route, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        keep = seg_len > 1e-6
+        seg, seg_len, pts = seg[keep], seg_len[keep], route[:-1][keep]
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        total = float(cum[-1])
+
+        def at(t: float) -> Leader:
+            s = min(start_s + speed * max(t - wait_s, 0.0), total)
+            k = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
+            direction = seg[k] / seg_len[k]
+            p = pts[k] + direction * (s - cum[k])
+            moving = wait_s <= t and s < total
+            vel = np.append(direction * speed, 0.0) if moving else np.zeros(3)
+            return Leader(np.append(p, -alt_m), vel, math.atan2(direction[1], direction[0]))
+
+        return at, total
+
+    async def _fly_patrol(self) -> RunOutcome:
+        ids = self.plan.sysids
+        extra = self.plan.extra
+        alt = self.plan.legs[0].work_alt_m
+        speed = self.plan.legs[0].speed_mps
+        await self._set_rtl_layers()
+        airborne = [s for s in ids if self.gcs.vehicle(s).in_air]
+        results = await asyncio.gather(*(self.gcs.arm_and_takeoff(leg.sysid, leg.transit_alt_m)
+                                         for leg in self.plan.legs if leg.sysid not in airborne),
+                                       return_exceptions=True)
+        bad = [str(r) for r in results if isinstance(r, BaseException)]
+        if bad:
+            raise MissionError(f"takeoff failed: {'; '.join(bad)}")
+        if self.on_flying:
+            self.on_flying()
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 60.0 / self.time_scale + 20.0
+        while not all(self.gcs.vehicle(s).relative_alt_m > alt - 2.0 for s in ids):
+            if loop.time() > deadline:
+                raise MissionError("patrol: the vehicles did not reach their altitude in time")
+            await asyncio.sleep(0.1)
+        route = np.asarray(self.plan.route_ne, dtype=float)
+        formation = formation_for(extra["formation"], len(ids), extra["spacing_m"])
+        pos = np.array([self._fleet_pos(s) for s in ids])
+        join_s = float(np.max(np.linalg.norm(pos[:, :2] - route[0], axis=1))) / speed + 5.0
+        done_m = float(self.resume_from.get(0, 0))
+        reference, total_m = self._route_reference(route, alt, speed, done_m, join_s)
+        limits = Limits(along_track_min_mps=None, speed_max_mps=max(1.5 * speed, speed + 3.0))
+        self._flight = FormationFlight(self.gcs, ids, FormationPlan(formation, reference, limits=limits),
+                                       self.frame, time_scale=self.time_scale)
+        duration_s = (join_s + (total_m - done_m) / speed + 5.0) / self.time_scale
+
+        async def track() -> None:
+            t0 = loop.time()
+            while True:
+                now = self.gcs.now()
+                for s in ids:
+                    with contextlib.suppress(GcsError):
+                        p = self._fleet_pos(s)
+                        if np.all(np.isfinite(p)):
+                            self.recorder.sample(SampleRecord(s, now, "TRACK", 0.0, *map(float, p)))
+                for icao, tr in list(self.gcs.state.adsb.items()):
+                    p = np.atleast_1d(self.frame.ned(tr.lat_deg, tr.lon_deg, tr.alt_m))
+                    self.recorder.sample(SampleRecord(int(icao), now, "INTRUDER", float(tr.speed_mps), *map(float, p)))
+                t_mission = (loop.time() - t0) * self.time_scale
+                s_now = min(done_m + speed * max(t_mission - join_s, 0.0), total_m)
+                self.recorder.progress(s_now / max(total_m, 1e-9), {"0": int(s_now)})
+                await asyncio.sleep(TRACK_PERIOD_S / self.time_scale)
+
+        tracker = asyncio.create_task(track())
+        try:
+            stats = await self._flight.run(duration_s)
+        finally:
+            tracker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await tracker
+        self.recorder.progress(1.0, {"0": int(total_m)})
+        await self._flight.disengage()
+        await self.gcs.cluster_rtl(ids)
+        out = RunOutcome(completed=[s for s in ids if s not in stats.dropped])
+        out.lost = {s: f"vehicle {s} dropped out of the formation" for s in stats.dropped}
+        return out
+
+    # -- entry points -------------------------------------------------------------------------------
+    async def run(self) -> RunOutcome:
+        self._unsubscribe = self.gcs.subscribe(self._on_message)
+        try:
+            if self.plan.kind == "patrol":
+                return await self._fly_patrol()
+            return await self._fly_legs()
+        finally:
+            if self._unsubscribe:
+                self._unsubscribe()
+
+    async def abort(self) -> None:
+        """Bring the cluster home on its altitude layers (the caller cancels run())."""
+        if self._flight is not None:
+            self._flight.stop()
+            with contextlib.suppress(GcsError):
+                await self._flight.disengage()
+        await self.gcs.cluster_rtl(self.plan.sysids)

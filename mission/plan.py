@@ -1,0 +1,127 @@
+"""What each UAV flies: a leg per vehicle, turned into MAVLink mission items or a QGroundControl plan.
+
+A leg is flown in the fleet frame (north/east metres from the fleet origin). Every vehicle takes
+off and transits on its own altitude layer (so transit legs from the spawn line to the work area
+never share an altitude), descends to the work altitude at the start of its path, works the
+path, and returns on its layer. Water legs hover over each site and trigger the sampler
+(MAV_CMD_USER_1, param1 = hover seconds).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.frames import FleetFrame
+from gcs.ground_control import MissionItem
+
+M = mavlink
+CMD_SAMPLE_WATER = M.MAV_CMD_USER_1
+LAYER_M = 4.0  # vertical spacing of transit layers
+REL_ALT = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+
+@dataclass
+class VehicleLeg:
+    sysid: int
+    waypoints_ne: list[list[float]]  # (M, 2) fleet frame
+    work_alt_m: float  # above home
+    transit_alt_m: float
+    speed_mps: float
+    sample_at: list[int] = field(default_factory=list)  # waypoint indices with a water sample
+    site_ids: list[int] = field(default_factory=list)  # parallel to sample_at
+    hover_s: float = 0.0
+
+    def items(self, frame: FleetFrame, first_waypoint: int = 0) -> list[MissionItem]:
+        """Mission items; first_waypoint > 0 resumes a leg at that waypoint."""
+        wp = np.asarray(self.waypoints_ne, dtype=float).reshape(-1, 2)[first_waypoint:]
+        lat, lon = self._geodetic(frame, wp)
+        sample = dict(zip(self.sample_at, self.site_ids, strict=True))
+        items = [MissionItem(M.MAV_CMD_NAV_TAKEOFF, math.nan, math.nan, self.transit_alt_m, frame=REL_ALT),
+                 MissionItem(M.MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=self.speed_mps, param3=-1.0,
+                             frame=M.MAV_FRAME_MISSION)]
+        if len(wp):
+            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[0], lon[0], self.transit_alt_m, frame=REL_ALT))
+        for k in range(len(wp)):
+            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, frame=REL_ALT))
+            if k + first_waypoint in sample:
+                items.append(MissionItem(CMD_SAMPLE_WATER, param1=self.hover_s, frame=M.MAV_FRAME_MISSION))
+        items.append(MissionItem(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, frame=M.MAV_FRAME_MISSION))
+        return items
+
+    def work_item_index(self, items: list[MissionItem]) -> list[int]:
+        """For each mission item, the waypoint index (of this leg) it belongs to, or -1 before the work starts."""
+        out, k = [], -1
+        seen_transit = False
+        for it in items:
+            if it.command == M.MAV_CMD_NAV_WAYPOINT:
+                if not seen_transit:
+                    seen_transit = True
+                else:
+                    k += 1
+            out.append(k)
+        return out
+
+    @staticmethod
+    def _geodetic(frame: FleetFrame, wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not len(wp):
+            return np.empty(0), np.empty(0)
+        lat, lon, _ = frame.geodetic(np.column_stack([wp, np.zeros(len(wp))]))
+        return np.atleast_1d(lat), np.atleast_1d(lon)
+
+
+@dataclass
+class MissionPlan:
+    kind: str
+    frame_origin: tuple[float, float, float]  # lat, lon, alt of the fleet frame
+    legs: list[VehicleLeg]
+    route_ne: list[list[float]] = field(default_factory=list)  # patrol: the reference route
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def frame(self) -> FleetFrame:
+        return FleetFrame(*self.frame_origin)
+
+    @property
+    def sysids(self) -> list[int]:
+        return [leg.sysid for leg in self.legs]
+
+    def leg(self, sysid: int) -> VehicleLeg:
+        return next(leg for leg in self.legs if leg.sysid == sysid)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MissionPlan:
+        return cls(d["kind"], tuple(d["frame_origin"]), [VehicleLeg(**leg) for leg in d["legs"]],
+                   d.get("route_ne", []), d.get("extra", {}))
+
+
+def assign_layers(sysids: list[int], work_alt_m: float) -> dict[int, float]:
+    """Transit altitude per vehicle: the work altitude plus one layer per vehicle, lowest sysid lowest."""
+    return {s: work_alt_m + LAYER_M * (k + 1) for k, s in enumerate(sorted(sysids))}
+
+
+def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float] | None = None) -> dict:
+    """A QGroundControl .plan file (JSON) of one vehicle's leg, PX4 multicopter."""
+    items = []
+    for k, it in enumerate(leg.items(frame)):
+        lat = None if math.isnan(it.lat_deg) else it.lat_deg
+        lon = None if math.isnan(it.lon_deg) else it.lon_deg
+        alt = None if math.isnan(it.alt_m) else it.alt_m
+        params = [it.param1, it.param2, it.param3, None if math.isnan(it.param4) else it.param4,
+                  lat if lat is not None else 0, lon if lon is not None else 0, alt if alt is not None else 0]
+        items.append({"type": "SimpleItem", "autoContinue": True, "command": int(it.command), "doJumpId": k + 1,
+                      "frame": int(it.frame), "params": params, "Altitude": alt, "AltitudeMode": 1,
+                      "AMSLAltAboveTerrain": None})
+    home = home or (frame.lat_deg, frame.lon_deg, frame.alt_m)
+    return {"fileType": "Plan", "version": 1, "groundStation": "uav-cluster",
+            "mission": {"version": 2, "firmwareType": M.MAV_AUTOPILOT_PX4, "vehicleType": M.MAV_TYPE_QUADROTOR,
+                        "cruiseSpeed": leg.speed_mps, "hoverSpeed": leg.speed_mps,
+                        "plannedHomePosition": list(home), "items": items},
+            "geoFence": {"version": 2, "circles": [], "polygons": []},
+            "rallyPoints": {"version": 2, "points": []}}

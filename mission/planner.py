@@ -1,0 +1,199 @@
+"""From a validated request and the live fleet to a MissionPlan, or a MissionValidationError saying why not.
+
+Nothing here flies or stores anything: a request that fails any check leaves no trace.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from shapely.geometry import Polygon
+
+from gcs.frames import FleetFrame
+from gcs.state import VehicleState
+
+from . import geo, planning
+from .errors import MissionValidationError
+from .plan import MissionPlan, VehicleLeg, assign_layers
+from .spec import DustSpec, MissionBase, PatrolSpec, WaterSpec
+
+
+@dataclass(frozen=True)
+class MissionLimits:
+    min_alt_m: float = 3.0
+    max_alt_m: float = 120.0  # the usual legal ceiling for small UAVs
+    min_speed_mps: float = 1.0
+    max_speed_mps: float = 12.0  # PX4's MPC_XY_VEL_MAX
+    max_area_m2: float = 1.0e6
+    max_extent_m: float = 3000.0
+    max_sites: int = 100
+    min_battery: float = 0.3  # fraction
+    stale_s: float = 3.0  # a vehicle not heard for this long is not available
+    fence_ne: Polygon | None = None  # fleet frame, north/east
+
+
+@dataclass(frozen=True)
+class FleetView:
+    """What the planner needs to know about the fleet right now."""
+
+    vehicles: Mapping[int, VehicleState]
+    busy: Mapping[int, int]  # sysid -> id of the mission it is flying
+    now_s: float
+
+
+def _availability(v: VehicleState, view: FleetView, limits: MissionLimits) -> str | None:
+    if view.now_s - v.last_heard_s > limits.stale_s:
+        return f"vehicle {v.sysid} not heard for {view.now_s - v.last_heard_s:.1f} s"
+    if v.sysid in view.busy:
+        return f"vehicle {v.sysid} is busy with mission {view.busy[v.sysid]}"
+    if not v.healthy:
+        bad = sorted(k for k, ok in v.health.items() if not ok) or ["no SYS_STATUS yet"]
+        return f"vehicle {v.sysid} is not healthy ({', '.join(bad)})"
+    if not math.isnan(v.battery_remaining) and v.battery_remaining < limits.min_battery:
+        return f"vehicle {v.sysid} battery at {v.battery_remaining:.0%}, below {limits.min_battery:.0%}"
+    if v.mode in ("EMERGENCY", "TERMINATION"):
+        return f"vehicle {v.sysid} is in {v.mode}"
+    if math.isnan(v.home_lat_deg):
+        return f"vehicle {v.sysid} has not reported its home position yet"
+    return None
+
+
+def select_vehicles(selection: int | list[int], view: FleetView, limits: MissionLimits) -> list[int]:
+    if isinstance(selection, list):
+        unknown = [s for s in selection if s not in view.vehicles]
+        if unknown:
+            known = ", ".join(str(s) for s in sorted(view.vehicles)) or "none"
+            raise MissionValidationError(f"unknown vehicle {', '.join(map(str, unknown))} (known: {known})")
+        problems = [p for s in selection if (p := _availability(view.vehicles[s], view, limits))]
+        if problems:
+            raise MissionValidationError("; ".join(problems))
+        return list(selection)
+    ok, problems = [], []
+    for s in sorted(view.vehicles):
+        p = _availability(view.vehicles[s], view, limits)
+        (problems if p else ok).append(p or s)
+    if len(ok) < selection:
+        why = f": {'; '.join(problems)}" if problems else ""
+        if not ok:
+            raise MissionValidationError(f"no healthy vehicles available (need {selection}){why}")
+        raise MissionValidationError(f"need {selection} healthy idle vehicles, {len(ok)} available{why}")
+    return ok[:selection]
+
+
+def _check_common(spec: MissionBase, limits: MissionLimits) -> None:
+    if not limits.min_alt_m <= spec.altitude_m <= limits.max_alt_m:
+        raise MissionValidationError(
+            f"altitude_m {spec.altitude_m:g} is outside the limits {limits.min_alt_m:g}-{limits.max_alt_m:g} m")
+    if not limits.min_speed_mps <= spec.speed_mps <= limits.max_speed_mps:
+        raise MissionValidationError(
+            f"speed_mps {spec.speed_mps:g} is outside the limits {limits.min_speed_mps:g}-{limits.max_speed_mps:g} m/s")
+
+
+def _check_area(area: Polygon, limits: MissionLimits) -> None:
+    geo.check_area(area, limits.max_area_m2, limits.max_extent_m)
+    geo.check_inside_fence(area, limits.fence_ne)
+
+
+def _starts(sysids: Iterable[int], view: FleetView, frame: FleetFrame) -> dict[int, np.ndarray]:
+    out = {}
+    for s in sysids:
+        v = view.vehicles[s]
+        p = frame.vehicle_origin(v) + (v.pos_ned_m if np.all(np.isfinite(v.pos_ned_m)) else v.home_ned_m)
+        out[s] = p[:2]
+    return out
+
+
+def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: FleetFrame,
+                 limits: MissionLimits = MissionLimits()) -> MissionPlan:
+    _check_common(spec, limits)
+    sysids = select_vehicles(spec.vehicles, view, limits)
+    origin = (frame.lat_deg, frame.lon_deg, frame.alt_m)
+    layers = assign_layers(sysids, spec.altitude_m)
+    if max(layers.values()) > limits.max_alt_m:
+        raise MissionValidationError(
+            f"{len(sysids)} vehicles need transit layers up to {max(layers.values()):g} m, above the "
+            f"{limits.max_alt_m:g} m limit: fly lower or with fewer vehicles")
+    starts = _starts(sysids, view, frame)
+    centre = np.mean(list(starts.values()), axis=0)
+
+    if isinstance(spec, DustSpec):
+        area = geo.area_to_local(spec.area, frame)
+        _check_area(area, limits)
+        paths = planning.coverage_paths(area, len(sysids), spec.spacing_m, start_ne=centre)
+        legs = _match_paths(sysids, [np.asarray(p) for p in paths], starts)
+        return MissionPlan("dust_monitoring", origin,
+                           [VehicleLeg(s, p.tolist(), spec.altitude_m, layers[s], spec.speed_mps) for s, p in legs],
+                           extra={"area_ne": [list(map(float, c)) for c in area.exterior.coords]})
+
+    if isinstance(spec, WaterSpec):
+        lonlat, props = geo.parse_sites(spec.sites)
+        sites_ne = geo.lonlat_to_local(frame, lonlat)
+        site_ids = _site_ids(props)
+        if len(sites_ne) > limits.max_sites:
+            raise MissionValidationError(f"{len(sites_ne)} sites, above the limit of {limits.max_sites}")
+        if len(sites_ne) < len(sysids):
+            raise MissionValidationError(f"{len(sites_ne)} sites for {len(sysids)} vehicles: select fewer vehicles")
+        span = geo.diameter_m(sites_ne)
+        if span > limits.max_extent_m:
+            raise MissionValidationError(f"sites span {span:.0f} m, above the {limits.max_extent_m:g} m limit")
+        geo.check_inside_fence(sites_ne, limits.fence_ne, what="sites")
+        routes = planning.sampling_routes(sites_ne, len(sysids), start_ne=centre)
+        paths = [sites_ne[r] for r in routes]
+        legs = []
+        for s, path in _match_paths(sysids, paths, starts):
+            route = next(r for r, p in zip(routes, paths, strict=True) if p is path)
+            legs.append(VehicleLeg(s, path.tolist(), spec.altitude_m, layers[s], spec.speed_mps,
+                                   sample_at=list(range(len(route))), site_ids=[int(site_ids[i]) for i in route],
+                                   hover_s=spec.hover_s))
+        return MissionPlan("water_sampling", origin, legs,
+                           extra={"sites": {int(i): [float(x) for x in p] for i, p in zip(site_ids, sites_ne,
+                                                                                           strict=True)}})
+
+    # patrol: one reference route for the whole formation
+    if spec.area is not None:
+        area = geo.area_to_local(spec.area, frame)
+        _check_area(area, limits)
+        route = planning.patrol_route(area, spec.laps, inset_m=spec.spacing_m * 1.5)
+        area_coords = [list(map(float, c)) for c in area.exterior.coords]
+    else:
+        line = geo.route_to_local(spec.route, frame)
+        length = planning.path_length(line)
+        if length > limits.max_extent_m * 4:
+            raise MissionValidationError(f"route is {length:.0f} m long, above {limits.max_extent_m * 4:g} m")
+        geo.check_inside_fence(line, limits.fence_ne, what="route")
+        route = planning.patrol_route(line, spec.laps, inset_m=0.0)
+        area_coords = []
+    route = np.asarray(route, dtype=float)
+    legs = [VehicleLeg(s, [], spec.altitude_m, layers[s], spec.speed_mps) for s in sysids]
+    return MissionPlan("patrol", origin, legs, route_ne=route.tolist(),
+                       extra={"formation": spec.formation, "spacing_m": spec.spacing_m, "laps": spec.laps,
+                              "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords})
+
+
+def _site_ids(props: list[dict]) -> list[int]:
+    """Site ids from the features' 'id' property, else 1..K in document order; must be unique integers."""
+    ids = []
+    for k, p in enumerate(props):
+        raw = p.get("id", k + 1)
+        if isinstance(raw, bool) or not isinstance(raw, int | float) or raw != int(raw):
+            raise MissionValidationError(f"site {k + 1}: property 'id' must be an integer, got {raw!r}")
+        ids.append(int(raw))
+    if len(set(ids)) != len(ids):
+        raise MissionValidationError("sites: two sites share an id")
+    return ids
+
+
+def _match_paths(sysids: list[int], paths: list[np.ndarray], starts: Mapping[int, np.ndarray]):
+    """Give each vehicle the path whose start is nearest (greedy on the global nearest pair)."""
+    free_v, free_p, out = list(sysids), list(range(len(paths))), []
+    while free_v:
+        s, k = min(((s, k) for s in free_v for k in free_p),
+                   key=lambda sk: float(np.linalg.norm(paths[sk[1]][0] - starts[sk[0]])) if len(paths[sk[1]])
+                   else math.inf)
+        out.append((s, paths[k]))
+        free_v.remove(s)
+        free_p.remove(k)
+    return sorted(out, key=lambda x: x[0])
