@@ -51,8 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     if command == "evaluate":
         from mission import evaluate_cli
 
-        evaluate_sub = evaluate.add_subparsers(dest="what", required=True)
-        evaluate_cli.add_arguments(evaluate_sub.add_parser("water", help="water quality of samples in a CSV file"))
+        evaluate_cli.add_arguments(evaluate)
     modules = {}
     for name, (module, help_text) in BENCHMARKS.items():
         p = bench_sub.add_parser(name, help=help_text)

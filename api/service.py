@@ -160,6 +160,8 @@ class Service:
         snap = _json_safe(v.snapshot())
         snap["last_heard_age_s"] = round(self.gcs.now() - v.last_heard_s, 3)
         snap["mission_id"] = self.busy().get(sysid)
+        snap["messages"] = [{"time_s": round(t, 3), "severity": int(sev), "text": str(text)}
+                            for t, sev, text in list(v.statustext)[-5:]]
         return snap
 
     def vehicles(self) -> list[dict]:

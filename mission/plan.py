@@ -21,6 +21,7 @@ from gcs.ground_control import MissionItem
 M = mavlink
 CMD_SAMPLE_WATER = M.MAV_CMD_USER_1
 LAYER_M = 4.0  # vertical spacing of transit layers
+SAMPLE_ACCEPTANCE_M = 1.0  # the sampler hangs below the UAV: sites are a few metres across
 REL_ALT = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
@@ -46,7 +47,10 @@ class VehicleLeg:
         if len(wp):
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[0], lon[0], self.transit_alt_m, frame=REL_ALT))
         for k in range(len(wp)):
-            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, frame=REL_ALT))
+            # A sampling waypoint must be reached exactly (PX4's default NAV_ACC_RAD is 10 m): param2.
+            accept = SAMPLE_ACCEPTANCE_M if k + first_waypoint in sample else 0.0
+            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, param2=accept,
+                                     frame=REL_ALT))
             if k + first_waypoint in sample:
                 items.append(MissionItem(CMD_SAMPLE_WATER, param1=self.hover_s, frame=M.MAV_FRAME_MISSION))
         items.append(MissionItem(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, frame=M.MAV_FRAME_MISSION))
