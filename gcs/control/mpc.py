@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from .barrier import FloatArray, IntArray, Obstacles, obstacle_distance
 from .errors import ControlError
@@ -56,6 +57,10 @@ class MpcConfig:
     sqp_iterations: int = 4
     sqp_tol_m: float = 1e-3
     max_traffic: int | None = 8  # nearest other UAVs considered per UAV
+    # None: D-CBF rows are hard (an infeasible QP brakes). A weight: one slack s_k >= 0 per UAV and
+    # step, shared by its D-CBF rows, costing weight * (s + s^2) (metres of h): a UAV pushed inside
+    # its margin (tracking error, a surprise) still gets the least-violating plan instead of braking.
+    cbf_slack_weight: float | None = None
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -143,6 +148,18 @@ def brake_plan(vel_mps: FloatArray, a_max_mps2: FloatArray, horizon: int, dt_s: 
     return u
 
 
+def _ball_pairs(points: FloatArray, radius: FloatArray, targets: FloatArray) -> tuple[IntArray, IntArray]:
+    """(i, j) with |points[i] - targets[j]| <= radius[i], i ascending (a k-d tree on the targets)."""
+    if points.shape[0] == 0 or targets.shape[0] == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return z, z
+    hits = cKDTree(targets).query_ball_point(points, radius)
+    counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=points.shape[0])
+    i = np.repeat(np.arange(points.shape[0], dtype=np.int64), counts)
+    j = np.fromiter((x for h in hits for x in h), dtype=np.int64, count=int(counts.sum()))
+    return i, j
+
+
 @dataclass(frozen=True)
 class _Pairs:
     owner: IntArray  # UAV of the problem
@@ -204,19 +221,38 @@ class DcbfMpc:
         res = self._sqp(*args, guess, self._qp)
         if res.success or n == 1:
             return res
-        # One infeasible UAV sinks the whole block: retry each UAV alone so only it brakes.
-        parts = []
-        for i in range(n):
-            own = np.where(trf.owner == i, 0, -1)
-            sub = Traffic(trf.pos_m, trf.radius_m, own)
-            parts.append(self._sqp(pos[i:i + 1], vel[i:i + 1], goal[i:i + 1], rad[i:i + 1], u_prev[i:i + 1],
-                                   ref[i:i + 1], obs_at, sub, guess[i:i + 1], self._scratch))
+        # One infeasible UAV sinks the whole block: retry the two halves, recursively, so only the
+        # infeasible UAVs brake (a few solves when one UAV of a large batch is stuck, n when all are).
+        half = n // 2
+        parts = [self._retry(np.arange(half), *args, guess), self._retry(np.arange(half, n), *args, guess)]
         fb = np.concatenate([p.fallback for p in parts])
         return MpcResult(
-            success=not fb.any(), status=f"per-UAV retry after cluster failure ({res.status}); braking: "
+            success=not fb.any(), status=f"split retry after cluster failure ({res.status}); braking: "
             f"{np.flatnonzero(fb).tolist()}", iterations=res.iterations + sum(p.iterations for p in parts),
             solve_time_s=res.solve_time_s + sum(p.solve_time_s for p in parts),
             sqp_iterations=res.sqp_iterations + sum(p.sqp_iterations for p in parts), fallback=fb,
+            **{f: np.concatenate([getattr(p, f) for p in parts]) for f in
+               ("pos_m", "vel_mps", "u_mps2", "theta", "omega_min", "min_h_m")})
+
+    def _retry(self, idx: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray, rad: FloatArray,
+               u_prev: FloatArray, ref: FloatArray, obs_at: list[Obstacles], trf: Traffic,
+               guess: FloatArray) -> MpcResult:
+        where = np.full(pos.shape[0], -1, dtype=np.int64)
+        where[idx] = np.arange(idx.size)
+        own = np.where(trf.owner >= 0, where[np.maximum(trf.owner, 0)], -1)
+        sub = Traffic(trf.pos_m, trf.radius_m, own)
+        res = self._sqp(pos[idx], vel[idx], goal[idx], rad[idx], u_prev[idx], ref[idx], obs_at, sub, guess[idx],
+                        self._scratch)
+        if res.success or idx.size == 1:
+            return res
+        half = idx.size // 2
+        args = (pos, vel, goal, rad, u_prev, ref, obs_at, trf, guess)
+        parts = [self._retry(idx[:half], *args), self._retry(idx[half:], *args)]
+        return MpcResult(
+            success=False, status=res.status, iterations=res.iterations + sum(p.iterations for p in parts),
+            solve_time_s=res.solve_time_s + sum(p.solve_time_s for p in parts),
+            sqp_iterations=res.sqp_iterations + sum(p.sqp_iterations for p in parts),
+            fallback=np.concatenate([p.fallback for p in parts]),
             **{f: np.concatenate([getattr(p, f) for p in parts]) for f in
                ("pos_m", "vel_mps", "u_mps2", "theta", "omega_min", "min_h_m")})
 
@@ -232,21 +268,27 @@ class DcbfMpc:
         owner, obs_i, trf_i = [], [], []
         o0 = obs_at[0]
         if o0.count:
-            ii, oo = np.repeat(np.arange(n), o0.count), np.tile(np.arange(o0.count), n)
+            # k-d tree candidates (horizontal distance never exceeds the signed distance plus the
+            # radius, so the ball is conservative), then the exact test on the candidates only.
+            drift_all = hor * cfg.dt_s * (np.linalg.norm(o0.vel_mps, axis=1) + np.maximum(o0.radius_rate_mps, 0))
+            ball = reach + rad + float(np.max(o0.radius_m + o0.margin_m + drift_all)) + 1e-9
+            ii, oo = _ball_pairs(pos[:, :2], ball, o0.pos_m[:, :2])
             dist, _ = obstacle_distance(pos[ii], o0, oo)
-            drift = hor * cfg.dt_s * (np.linalg.norm(o0.vel_mps[oo], axis=1) + np.maximum(o0.radius_rate_mps[oo], 0))
-            keep = dist - o0.margin_m[oo] - rad[ii] <= reach[ii] + drift
+            keep = dist - o0.margin_m[oo] - rad[ii] <= reach[ii] + drift_all[oo]
             owner.append(ii[keep])
             obs_i.append(oo[keep])
             trf_i.append(np.full(int(keep.sum()), -1))
         m = trf.pos_m.shape[0]
         if m and n:
-            ii, jj = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
-            gap = (np.linalg.norm(pos[ii, None] - trf.pos_m[jj, : hor + 1], axis=2).min(axis=1)
-                   - rad[ii] - trf.radius_m[jj] - cfg.pair_margin_m)
+            path = trf.pos_m[:, : hor + 1]
+            spread = float(np.max(np.linalg.norm(path - path[:, :1], axis=2)))
+            ball = reach + rad + float(np.max(trf.radius_m)) + cfg.pair_margin_m + spread + 1e-9
+            ii, jj = _ball_pairs(pos, ball, path[:, 0])
+            gap = (np.linalg.norm(pos[ii, None] - path[jj], axis=2).min(axis=1)
+                   - rad[ii] - trf.radius_m[jj] - cfg.pair_margin_m) if ii.size else np.zeros(0)
             mine = trf.owner[jj] == ii
             keep = (gap <= reach[ii]) & ~mine
-            if cfg.max_traffic is not None:
+            if cfg.max_traffic is not None and ii.size:
                 order = np.lexsort((np.where(mine, np.inf, gap), ii))  # by owner, nearest first
                 rank = np.empty_like(order)
                 start = np.searchsorted(ii[order], ii[order])
@@ -301,7 +343,8 @@ class DcbfMpc:
         a_max, v_max = cfg.limits(d)
         pairs = self._select(pos, vel, rad, obs_at, trf)
         per = pairs.per_uav
-        nvar_u = hor * 3 * d + per * hor + hor  # [x_1..x_H, u_0..u_{H-1}, omega, Theta] per UAV
+        n_slack = hor if cfg.cbf_slack_weight is not None else 0
+        nvar_u = hor * 3 * d + per * hor + hor + n_slack  # [x_1..x_H, u_0..u_{H-1}, omega, Theta, slack] per UAV
         var0 = np.concatenate([[0], np.cumsum(nvar_u)[:-1]]).astype(np.int64)
         nv = int(nvar_u.sum())
         n_dyn, n_cbf = n * nx * hor, int(per.sum()) * hor
@@ -312,6 +355,7 @@ class DcbfMpc:
         xcol = var0[:, None, None] + ks[None, :, None] * nx + np.arange(nx)  # (n, H, 2d): x_{k+1}
         ucol = var0[:, None, None] + hor * nx + ks[None, :, None] * d + np.arange(d)  # (n, H, d)
         tcol = var0[:, None] + hor * 3 * d + (per * hor)[:, None] + ks  # (n, H)
+        scol = tcol + hor  # (n, H), only used with cbf_slack_weight
 
         # Dynamics (equality rows): x_{k+1} - A x_k - B u_k = 0, the k = 0 row carries x_0.
         rows_d = np.arange(n_dyn).reshape(n, hor, nx)
@@ -325,7 +369,10 @@ class DcbfMpc:
             dc += [prev, prev[..., d:]]
             dv += [np.full(prev.shape, -1.0), np.full(prev[..., d:].shape, -dt)]
         dyn_rhs = np.zeros((n, hor, nx))
-        dyn_rhs[:, 0, :d] = pos + dt * vel
+        # Positions are decision variables relative to each UAV's own start (x - pos): the rows
+        # then carry metres of motion, not the absolute coordinates, which keeps OSQP's tolerances
+        # meaningful far from the origin (a batch lays rounds out kilometres apart).
+        dyn_rhs[:, 0, :d] = dt * vel
         dyn_rhs[:, 0, d:] = vel
         # Variable bounds.
         lo_v, hi_v = np.full(nv, -np.inf), np.full(nv, np.inf)
@@ -335,13 +382,17 @@ class DcbfMpc:
         wcol = (var0[pairs.owner] + hor * 3 * d + pairs.local * hor)[:, None] + ks  # (P, H)
         lo_v[wcol.ravel()], hi_v[wcol.ravel()] = 0.0, 1.0
         lo_v[tcol.ravel()] = 0.0
+        if n_slack:
+            lo_v[scol.ravel()] = 0.0
         # Linear cost terms.
         q = np.zeros(nv)
         wpos = np.full(hor, cfg.a_x)
         wpos[-1] = cfg.a_terminal
-        q[xcol[..., :d]] = -2.0 * wpos[None, :, None] * ref[:, 1:]
+        q[xcol[..., :d]] = -2.0 * wpos[None, :, None] * (ref[:, 1:] - pos[:, None])
         q[ucol[:, 0]] += -2.0 * cfg.a_u_tilde * u_prev
         q[wcol] = -2.0 * cfg.c_omega
+        if n_slack:
+            q[scol] = float(cfg.cbf_slack_weight)
 
         def make_p() -> sp.csc_matrix:
             diag = np.zeros(nv)
@@ -354,6 +405,8 @@ class DcbfMpc:
             diag[ucol[:, 0]] += 2.0 * cfg.a_u_tilde
             diag[wcol] = 2.0 * cfg.c_omega
             diag[tcol] = 2.0 * cfg.c_theta
+            if n_slack:
+                diag[scol] = 2.0 * float(cfg.cbf_slack_weight)
             mat = sp.diags(diag, format="coo")
             if hor > 1:  # coupling of u_{k-1} and u_k from the rate term, upper triangle only
                 r_, c_ = ucol[:, :-1].ravel(), ucol[:, 1:].ravel()
@@ -370,16 +423,21 @@ class DcbfMpc:
             h_ref = np.maximum(h[:, :hor], np.minimum(0.0, h0) * (1.0 - cfg.gamma) ** ks)
             crow = r_cbf + np.arange(n_cbf).reshape(-1, hor)  # pairs are sorted by owner, as is wcol
             pc = xcol[pairs.owner][..., :d]  # (P, H, d) p_{k+1} columns
-            cbf_lo = np.einsum("pkd,pkd->pk", g[:, 1:], pbar[pairs.owner, 1:]) - h[:, 1:] + cfg.backoff_m
+            p_loc = pbar - pos[:, None]
+            cbf_lo = np.einsum("pkd,pkd->pk", g[:, 1:], p_loc[pairs.owner, 1:]) - h[:, 1:] + cfg.backoff_m
             # CLF rows, V linearised at pbar: V(p) ~ a^T p + C with a = 2 (pbar - goal).
             av = 2.0 * (pbar - goal[:, None])
-            cv = np.sum((pbar - goal[:, None]) ** 2, axis=2) - np.sum(av * pbar, axis=2)
+            cv = np.sum((pbar - goal[:, None]) ** 2, axis=2) - np.sum(av * p_loc, axis=2)
             cv[:, 0] = np.sum((pos - goal) ** 2, axis=1)  # V(x_0) is exact: x_0 is data
             lrow = r_clf + np.arange(n * hor).reshape(n, hor)
             parts_r = dr + [r_bnd + np.arange(nv), np.repeat(crow[..., None], d, 2), crow,
                             np.repeat(lrow[..., None], d, 2), lrow]
             parts_c = dc + [np.arange(nv), pc, wcol, xcol[..., :d], tcol]
             parts_v = dv + [np.ones(nv), g[:, 1:], -(1.0 - cfg.gamma) * h_ref, av[:, 1:], np.full((n, hor), -1.0)]
+            if n_slack and n_cbf:
+                parts_r.append(crow)
+                parts_c.append(scol[pairs.owner])
+                parts_v.append(np.ones(crow.shape))
             if hor > 1:
                 parts_r.append(np.repeat(lrow[:, 1:, None], d, 2))
                 parts_c.append(xcol[:, :-1, :d])
@@ -518,12 +576,79 @@ class EventTrigger:
         return tuple(reasons)
 
 
+def _reach_m(config: MpcConfig, vel: FloatArray, d: int) -> FloatArray:
+    """Bound on how far a UAV can get from where it is within one horizon."""
+    a_max, v_max = config.limits(d)
+    vbar = np.maximum(np.linalg.norm(vel, axis=1), np.linalg.norm(v_max))
+    return config.horizon * config.dt_s * (vbar + 0.5 * config.dt_s * np.linalg.norm(a_max))
+
+
+def trigger_batch(trigger: EventTrigger, config: MpcConfig, has_plan: BoolArray, offset: IntArray,
+                  plan_pos: FloatArray, plan_vel: FloatArray, pos: FloatArray, vel: FloatArray, rad: FloatArray,
+                  obstacles: Obstacles | None, published: FloatArray, candidates: tuple[IntArray, IntArray],
+                  check: BoolArray) -> dict[str, BoolArray]:
+    """EventTrigger.check for many UAVs at once: reason -> (n,) mask (only where `check`).
+
+    plan_* are (n, H+1, d) cached plans (rows without a plan are ignored), offset the step each
+    plan is at, published (n, H+1, d) every UAV's published plan, candidates the UAV pairs (i, j)
+    that can come within reach of each other this horizon (both orders)."""
+    n, hor = pos.shape[0], config.horizon
+    none = np.zeros(n, dtype=bool)
+    out = {r: none.copy() for r in TRIGGER_REASONS}
+    out["no_plan"] = check & ~has_plan
+    live = check & has_plan
+    if trigger.always:
+        out["always"] = live.copy()
+    remaining = hor - offset
+    out["plan_exhausted"] = live & (remaining < trigger.min_remaining_steps)
+    live &= remaining >= 0
+    k_now = np.clip(offset, 0, hor)
+    rows = np.arange(n)
+    out["state_deviation"] = live & ((np.linalg.norm(pos - plan_pos[rows, k_now], axis=1) > trigger.pos_tol_m)
+                                     | (np.linalg.norm(vel - plan_vel[rows, k_now], axis=1) > trigger.vel_tol_mps))
+    # ahead[i, k] = plan position k steps from now; valid while k_now + k <= H.
+    ks = np.arange(hor + 1)
+    idx = k_now[:, None] + ks[None, :]
+    valid = idx <= hor
+    ahead = plan_pos[rows[:, None], np.minimum(idx, hor)]
+    if obstacles is not None and obstacles.count and live.any():
+        reach = _reach_m(config, vel, pos.shape[1])
+        drift = hor * trigger.dt_s * (np.linalg.norm(obstacles.vel_mps, axis=1)
+                                      + np.maximum(obstacles.radius_rate_mps, 0.0))
+        ball = reach + rad + float(np.max(obstacles.radius_m + obstacles.margin_m + drift)) + 1e-9
+        live_idx = np.flatnonzero(live)
+        ii, oo = _ball_pairs(pos[live_idx, :2], ball[live_idx], obstacles.pos_m[:, :2])
+        ii = live_idx[ii]
+        hit = np.zeros(ii.shape[0], dtype=bool)
+        for k in range(hor + 1):
+            sel = np.flatnonzero(valid[ii, k] & ~hit)
+            if sel.size == 0:
+                continue
+            o_k = obstacles.predicted(k * trigger.dt_s)
+            d_pred, _ = obstacle_distance(ahead[ii[sel], k], o_k, oo[sel])
+            hit[sel] |= o_k.margin_m[oo[sel]] + rad[ii[sel]] - d_pred >= 0.0  # eq 37
+        out["obstacle"][ii[hit]] = True
+    ci, cj = candidates
+    sel = live[ci] & (ci != cj)
+    ci, cj = ci[sel], cj[sel]
+    if ci.size:
+        steps = np.minimum(hor + 1 - k_now[ci], published.shape[1])
+        gap = (np.linalg.norm(ahead[ci] - published[cj], axis=2)
+               - (rad[ci] + rad[cj] + trigger.pair_margin_m)[:, None])
+        gap[ks[None, :] >= steps[:, None]] = np.inf
+        conflict = gap.min(axis=1) <= 0.0  # eq 38
+        out["uav_conflict"][ci[conflict]] = True
+    return out
+
+
 @dataclass(frozen=True)
 class ControlStep:
     u_mps2: FloatArray  # (n, d) inputs to apply now
     fired: BoolArray  # (n,) which UAVs' triggers fired
     reasons: tuple[tuple[str, ...], ...]
     results: tuple[MpcResult, ...]  # MPC solves of this step (priority rounds after the first)
+    ref_pos_m: FloatArray | None = None  # (n, d) plan state the input starts from (a setpoint to track)
+    ref_vel_mps: FloatArray | None = None
 
 
 class EventTriggeredMpc:
@@ -535,7 +660,12 @@ class EventTriggeredMpc:
     the next tick would flip-flop. The GCS is central, so it breaks the tie by priority: a fired
     UAV whose new plan conflicts with a lower-index UAV's plan re-solves against the fresh plans
     (at most max_rounds solves per tick; what is left is caught by the trigger next tick).
-    solve_count counts MPC solves; uav_solve_count the UAV plans they produced."""
+    solve_count counts MPC solves; uav_solve_count the UAV plans they produced.
+
+    Everything per UAV is an array (plans (n, H+1, d)), triggers are evaluated for all UAVs at
+    once with k-d tree candidate pairs, so one controller can carry many independent clusters
+    (e.g. benchmark rounds laid out far apart) at the cost of one OSQP call per tick. `active`
+    leaves UAVs out (landed, retired): they are neither checked, solved nor published."""
 
     def __init__(self, config: MpcConfig, n_uav: int, trigger: EventTrigger | None = None,
                  max_rounds: int = 3) -> None:
@@ -547,7 +677,10 @@ class EventTriggeredMpc:
         if abs(self.trigger.dt_s - config.dt_s) > 1e-12:
             raise ControlError("trigger and MPC must use the same dt_s")
         self.mpc = DcbfMpc(config)
-        self._plans: list[Plan | None] = [None] * n_uav
+        self._has_plan = np.zeros(n_uav, dtype=bool)
+        self._plan_pos: FloatArray | None = None
+        self._plan_vel: FloatArray | None = None
+        self._plan_u: FloatArray | None = None
         self._offset = np.zeros(n_uav, dtype=np.int64)
         self._u_last: FloatArray | None = None
         self.trigger_counts: Counter[str] = Counter()
@@ -559,66 +692,116 @@ class EventTriggeredMpc:
         return self.mpc.solve_count
 
     def _published(self, pos: FloatArray, vel: FloatArray) -> FloatArray:
+        """(n, H+1, d): the rest of each plan from its current step, continued at the plan's final
+        velocity past its end; constant velocity for a UAV without a plan."""
         hor, dt = self.config.horizon, self.config.dt_s
-        out = pos[:, None] + np.arange(hor + 1)[None, :, None] * dt * vel[:, None]  # no plan: constant velocity
-        for i, plan in enumerate(self._plans):
-            if plan is not None:
-                out[i] = plan.published(int(min(self._offset[i], plan.steps)), hor)
+        ks = np.arange(hor + 1)
+        out = pos[:, None] + ks[None, :, None] * dt * vel[:, None]
+        has = np.flatnonzero(self._has_plan)
+        if has.size:
+            assert self._plan_pos is not None and self._plan_vel is not None
+            idx = np.clip(self._offset[has], 0, hor)[:, None] + ks[None, :]
+            inside = np.minimum(idx, hor)
+            rows = has[:, None]
+            tail = self._plan_pos[rows, inside]
+            extra = np.maximum(idx - hor, 0)[..., None] * dt * self._plan_vel[has, hor][:, None]
+            out[has] = tail + extra
         return out
 
-    def _solve(self, idx: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray, rad: FloatArray,
-               obstacles: Obstacles | None, ref_pos_m: FloatArray | None) -> MpcResult:
+    def _candidates(self, pos: FloatArray, vel: FloatArray, rad: FloatArray,
+                    act: IntArray) -> tuple[IntArray, IntArray]:
+        """UAV pairs (both orders, among `act`) that could meet within a horizon."""
+        if act.size < 2:
+            z = np.zeros(0, dtype=np.int64)
+            return z, z
+        reach = _reach_m(self.config, vel[act], pos.shape[1])
+        radius = 2.0 * float(reach.max()) + 2.0 * float(rad[act].max()) + self.config.pair_margin_m + 1e-9
+        pairs = cKDTree(pos[act]).query_pairs(radius, output_type="ndarray").astype(np.int64)
+        i, j = act[pairs[:, 0]], act[pairs[:, 1]]
+        return np.concatenate([i, j]), np.concatenate([j, i])
+
+    def _solve(self, idx: IntArray, act: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray,
+               rad: FloatArray, obstacles: Obstacles | None, ref_pos_m: FloatArray | None) -> MpcResult:
         assert self._u_last is not None
+        hor, n, d = self.config.horizon, pos.shape[0], pos.shape[1]
         pub = self._published(pos, vel)
-        where = np.full(pos.shape[0], -1, dtype=np.int64)
+        where = np.full(n, -1, dtype=np.int64)
         where[idx] = np.arange(idx.size)
         ref = None if ref_pos_m is None else np.asarray(ref_pos_m, dtype=float)[idx]
         res = self.mpc.solve(pos[idx], vel[idx], goal[idx], rad[idx], obstacles=obstacles,
-                             traffic=Traffic(pub, rad, where), u_prev_mps2=self._u_last[idx], ref_pos_m=ref,
-                             guess_pos_m=pub[idx])
+                             traffic=Traffic(pub[act], rad[act], where[act]), u_prev_mps2=self._u_last[idx],
+                             ref_pos_m=ref, guess_pos_m=pub[idx])
         self.uav_solve_count += idx.size
-        for t, i in enumerate(idx):
-            # A braking plan is played for this step but not cached: the UAV re-solves next tick.
-            plan = Plan(res.pos_m[t], res.vel_mps[t], res.u_mps2[t], self.config.dt_s)
-            self._plans[i] = plan
-            self._offset[i] = -1 if res.fallback[t] else 0
+        if self._plan_pos is None:
+            self._plan_pos, self._plan_vel = np.zeros((n, hor + 1, d)), np.zeros((n, hor + 1, d))
+            self._plan_u = np.zeros((n, hor, d))
+        assert self._plan_vel is not None and self._plan_u is not None
+        self._plan_pos[idx], self._plan_vel[idx], self._plan_u[idx] = res.pos_m, res.vel_mps, res.u_mps2
+        self._has_plan[idx] = True
+        # A braking plan is played for this step but not cached: the UAV re-solves next tick.
+        self._offset[idx] = np.where(res.fallback, -1, 0)
         return res
 
     def step(self, pos_m: FloatArray, vel_mps: FloatArray, goal_m: FloatArray, radius_m: float | FloatArray,
-             obstacles: Obstacles | None = None, ref_pos_m: FloatArray | None = None) -> ControlStep:
+             obstacles: Obstacles | None = None, ref_pos_m: FloatArray | None = None,
+             active: BoolArray | None = None) -> ControlStep:
         pos = np.asarray(pos_m, dtype=float)
         if pos.ndim != 2 or pos.shape[0] != self.n_uav:
             raise ControlError(f"pos_m must be ({self.n_uav}, d), got {pos.shape}")
         n, d = pos.shape
+        hor = self.config.horizon
         vel = np.asarray(vel_mps, dtype=float).reshape(n, d)
         goal = np.broadcast_to(np.asarray(goal_m, dtype=float), (n, d))
         rad = np.broadcast_to(np.asarray(radius_m, dtype=float), (n,))
+        on = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool).reshape(n)
         if self._u_last is None or self._u_last.shape != (n, d):
             self._u_last = np.zeros((n, d))
-        for i in np.flatnonzero(self._offset < 0):  # last step braked: no plan to keep
-            self._plans[i], self._offset[i] = None, 0
-        everyone = Traffic(self._published(pos, vel), rad, np.arange(n))
-        reasons = tuple(self.trigger.check(self._plans[i], int(self._offset[i]), pos[i], vel[i], float(rad[i]),
-                                           obstacles, everyone, self_index=i) for i in range(n))
-        fired = np.array([bool(r) for r in reasons])
-        for r in reasons:
-            self.trigger_counts.update(r)
+        if self._plan_pos is not None and self._plan_pos.shape[2] != d:
+            raise ControlError(f"the controller's plans are {self._plan_pos.shape[2]}-D, got {d}-D states")
+        braked = self._offset < 0
+        self._has_plan[braked | ~on] = False  # last step braked (or retired): no plan to keep
+        self._offset[braked] = 0
+        act = np.flatnonzero(on)
+        cand = self._candidates(pos, vel, rad, act)
+        if self._plan_pos is None:
+            plan_pos = plan_vel = np.zeros((n, hor + 1, d))
+        else:
+            plan_pos, plan_vel = self._plan_pos, self._plan_vel
+        assert plan_vel is not None
+        masks = trigger_batch(self.trigger, self.config, self._has_plan, self._offset, plan_pos, plan_vel, pos,
+                              vel, rad, obstacles, self._published(pos, vel), cand, on)
+        names = [r for r in TRIGGER_REASONS if masks[r].any()]
+        for r in names:
+            self.trigger_counts[r] += int(masks[r].sum())
+        fired = np.zeros(n, dtype=bool)
+        for r in names:
+            fired |= masks[r]
+        reasons = tuple(tuple(r for r in names if masks[r][i]) for i in range(n))
         results: list[MpcResult] = []
         todo = np.flatnonzero(fired)
+        ci, cj = cand
+        lower = cj < ci  # j < i: j has priority over i
+        ci, cj = ci[lower], cj[lower]
         while todo.size and len(results) < self.max_rounds:
-            results.append(self._solve(todo, pos, vel, goal, rad, obstacles, ref_pos_m))
+            results.append(self._solve(todo, act, pos, vel, goal, rad, obstacles, ref_pos_m))
+            if ci.size == 0:
+                break
             pub = self._published(pos, vel)
-            gap = (np.linalg.norm(pub[:, None] - pub[None, :], axis=3).min(axis=2)
-                   - (rad[:, None] + rad[None, :] + self.config.pair_margin_m))
-            lower = np.tril(np.ones((n, n), dtype=bool), -1)  # j < i: j has priority over i
-            todo = np.array([i for i in np.flatnonzero(fired) if np.any((gap[i] <= 0) & lower[i])], dtype=np.int64)
-        u = np.empty((n, d))
-        for i, plan in enumerate(self._plans):
-            assert plan is not None
-            k = max(int(self._offset[i]), 0)
-            u[i] = plan.u_mps2[min(k, plan.steps - 1)]
-            if self._offset[i] >= 0:
-                self._offset[i] += 1
+            gap = (np.linalg.norm(pub[ci] - pub[cj], axis=2).min(axis=1)
+                   - (rad[ci] + rad[cj] + self.config.pair_margin_m))
+            bad = np.zeros(n, dtype=bool)
+            bad[ci[gap <= 0]] = True
+            todo = np.flatnonzero(bad & fired)
+        u = np.zeros((n, d))
+        ref_p, ref_v = pos.copy(), vel.copy()
+        has = np.flatnonzero(self._has_plan & on)
+        if has.size:
+            assert self._plan_u is not None and self._plan_pos is not None and self._plan_vel is not None
+            k = np.maximum(self._offset[has], 0)
+            u[has] = self._plan_u[has, np.minimum(k, hor - 1)]
+            ref_p[has] = self._plan_pos[has, np.minimum(k, hor)]
+            ref_v[has] = self._plan_vel[has, np.minimum(k, hor)]
+            self._offset[has] = np.where(self._offset[has] >= 0, self._offset[has] + 1, self._offset[has])
         self._u_last = u
         self.steps += 1
-        return ControlStep(u, fired, reasons, tuple(results))
+        return ControlStep(u, fired, reasons, tuple(results), ref_p, ref_v)
