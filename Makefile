@@ -4,6 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 VEHICLES ?= 5
+SPEEDUP ?= 1
 
 .PHONY: run test lint bench-sim clean
 
@@ -15,7 +16,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/uavcluster sim --vehicles $(VEHICLES) --world demo
+	$(VENV)/bin/uavcluster up --vehicles $(VEHICLES) --world demo --speedup $(SPEEDUP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

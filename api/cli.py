@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     up = sub.add_parser("up", help="the whole stack: simulated fleet + GCS + API (what `make run` starts)")
     officer = sub.add_parser("officer", help="officers and their tokens")
     evaluate = sub.add_parser("evaluate", help="evaluate measurements from a file")
+    mission = sub.add_parser("mission", help="create, watch and read missions of a running service")
     bench = sub.add_parser("bench", help="benchmarks (each prints one JSON object last)")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
 
@@ -48,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
 
         {"serve": serve_cli.add_serve_arguments, "up": serve_cli.add_up_arguments,
          "officer": serve_cli.add_officer_arguments}[command]({"serve": serve, "up": up, "officer": officer}[command])
+    if command == "mission":
+        from api import client_cli
+
+        client_cli.add_arguments(mission)
     if command == "evaluate":
         from mission import evaluate_cli
 
@@ -70,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         return serve_cli.run_up(args)
     if args.command == "officer":
         return serve_cli.run_officer(args)
+    if args.command == "mission":
+        return client_cli.run(args)
     if args.command == "evaluate":
         return evaluate_cli.run(args)
     if args.command == "bench":

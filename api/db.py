@@ -61,6 +61,8 @@ class Mission(Base):
     plan: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     vehicle_progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # sysid -> items reached
     message: Mapped[str] = mapped_column(Text, default="")  # why it failed / was interrupted
+    # Submission to the moment every vehicle accepted its mission / offboard setpoints, ms.
+    first_setpoint_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
     started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

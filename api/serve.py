@@ -39,6 +39,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle seconds per wall second (match the emulator's --speedup)")
     p.add_argument("--origin", type=_origin, default=None,
                    help="fleet frame origin LAT,LON,ALT (default: home of the lowest vehicle id)")
+    p.add_argument("--map", default=None, metavar="GEOJSON",
+                   help="known obstacles (FeatureCollection of Points with radius_m, or Polygons): missions are "
+                        "checked against them and formations avoid them")
     p.add_argument("--log-level", default="warning")
 
 
@@ -63,11 +66,39 @@ def add_officer_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--db", default=os.environ.get("UAVCLUSTER_DB", DEFAULT_DB_URL))
 
 
-def _settings(args: argparse.Namespace):
+def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
+    import json
+
     from .service import ServiceSettings
 
+    if args.map:
+        obstacle_map = json.loads(Path(args.map).read_text())
     return ServiceSettings(db_url=args.db, gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
-                           time_scale=args.time_scale, origin=args.origin)
+                           time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map)
+
+
+def world_path(world: str) -> Path:
+    """A world name of the emulator's bundled worlds ("demo") or a file."""
+    bundled = Path(__file__).resolve().parent.parent / "autopilot_sim" / "worlds" / f"{world}.json"
+    return bundled if bundled.exists() else Path(world)
+
+
+def world_obstacle_map(world: str) -> dict:
+    """The simulated world's obstacles as the GeoJSON map an operator would load for a real site."""
+    import json
+
+    import pymap3d
+
+    data = json.loads(world_path(world).read_text())
+    home = data.get("home", {})
+    lat0, lon0, alt0 = home.get("lat_deg", 30.2741), home.get("lon_deg", 120.1551), home.get("alt_m", 10.0)
+    features = []
+    for k, ob in enumerate(data.get("obstacles", [])):
+        lat, lon, _ = pymap3d.ned2geodetic(ob["north_m"], ob["east_m"], 0.0, lat0, lon0, alt0)
+        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]},
+                         "properties": {"name": f"obstacle {k + 1}", "radius_m": ob["radius_m"],
+                                        "height_m": ob.get("height_m")}})
+    return {"type": "FeatureCollection", "features": features}
 
 
 def _uvicorn(args: argparse.Namespace, settings) -> int:
@@ -141,7 +172,7 @@ First mission (a PM2.5 survey of the demo area, before sprinkling):
        -H 'Content-Type: application/json' -d @examples/dust_before.json
 """, flush=True)
     try:
-        return _uvicorn(args, _settings(args))
+        return _uvicorn(args, _settings(args, None if args.map else world_obstacle_map(args.world)))
     finally:
         sim.send_signal(signal.SIGTERM)
         try:

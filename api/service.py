@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import datetime as dt
 import logging
 import math
@@ -25,6 +26,7 @@ from gcs.errors import GcsError
 from gcs.formation_flight import FormationFlight, FormationPlan
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
+from gcs.obstacle_map import load_geojson
 from mission.errors import MissionError, MissionValidationError
 from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
 from mission.executor import MissionExecutor, SampleRecord
@@ -57,6 +59,7 @@ class ServiceSettings:
     time_scale: float = 1.0  # vehicle seconds per wall second (the emulator's --speedup)
     origin: tuple[float, float, float] | None = None  # fleet frame; default: home of the lowest sysid
     limits: MissionLimits = field(default_factory=MissionLimits)
+    obstacle_map: dict | None = None  # GeoJSON FeatureCollection (gcs.obstacle_map), checked and avoided
 
 
 class DbRecorder:
@@ -96,8 +99,8 @@ class Service:
         self.running: dict[int, RunningMission] = {}
         self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
         self._frame: FleetFrame | None = None
+        self._limits: MissionLimits | None = None
         self._flusher: asyncio.Task | None = None
-        self.first_setpoint_ms: dict[int, float] = {}  # mission id -> submit-to-first-setpoint
 
     # -- lifecycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -152,6 +155,15 @@ class Service:
                 self._frame = FleetFrame.at_home_of(min(homed, key=lambda v: v.sysid))
         return self._frame
 
+    def limits(self) -> MissionLimits:
+        """The configured limits with the obstacle map in the fleet frame (known once the frame is)."""
+        if self._limits is None:
+            obstacles = None
+            if self.settings.obstacle_map:
+                obstacles = load_geojson(self.settings.obstacle_map, self.frame())
+            self._limits = dataclasses.replace(self.settings.limits, obstacles=obstacles)
+        return self._limits
+
     def vehicle_snapshot(self, sysid: int) -> dict:
         v = self.gcs.state.vehicle(sysid)
         if v is None:
@@ -180,7 +192,7 @@ class Service:
         try:
             if isinstance(spec, DustSpec) and spec.compare_with is not None:
                 self._check_comparable(spec.compare_with)
-            plan = plan_mission(spec, self.fleet_view(), self.frame(), self.settings.limits)
+            plan = plan_mission(spec, self.fleet_view(), self.frame(), self.limits())
         except MissionValidationError as exc:
             self.audit(who, "mission.create", spec.type, body, f"rejected: {exc}")
             self.metrics.missions_rejected.inc()
@@ -210,12 +222,11 @@ class Service:
         loop = asyncio.get_running_loop()
 
         def on_flying() -> None:
-            self.first_setpoint_ms.setdefault(mission_id, (loop.time() - submitted_at) * 1e3)
-            self._set_status(mission_id, "flying", started=True)
+            self._set_status(mission_id, "flying", started=True, first_setpoint_ms=(loop.time() - submitted_at) * 1e3)
 
         executor = MissionExecutor(self.gcs, plan, recorder, time_scale=self.settings.time_scale,
                                    phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
-                                   resume_from=resume_from, on_flying=on_flying)
+                                   resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles)
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
         run.task = asyncio.create_task(self._run(run, plan))
@@ -289,7 +300,7 @@ class Service:
             s.commit()
 
     def _set_status(self, mission_id: int, status: str, message: str | None = None, progress: float | None = None,
-                    started: bool = False, finished: bool = False) -> None:
+                    started: bool = False, finished: bool = False, first_setpoint_ms: float | None = None) -> None:
         with self.sessions() as s:
             m = s.get(Mission, mission_id)
             if m is None:
@@ -301,6 +312,8 @@ class Service:
                 m.progress = progress
             if started and m.started_at is None:
                 m.started_at = utcnow()
+            if first_setpoint_ms is not None and m.first_setpoint_ms is None:
+                m.first_setpoint_ms = round(first_setpoint_ms, 1)
             if finished:
                 m.finished_at = utcnow()
             s.commit()
@@ -521,7 +534,8 @@ def _mission_json(m: Mission, sample_count: int | None) -> dict:
     out = {"id": m.id, "type": m.kind, "owner": m.owner, "status": m.status, "progress": round(m.progress, 4),
            "message": m.message, "vehicles": [leg["sysid"] for leg in (m.plan or {}).get("legs", [])],
            "spec": m.spec, "vehicle_progress": m.vehicle_progress, "created_at": iso(m.created_at),
-           "started_at": iso(m.started_at), "finished_at": iso(m.finished_at)}
+           "started_at": iso(m.started_at), "finished_at": iso(m.finished_at),
+           "first_setpoint_ms": m.first_setpoint_ms}
     if sample_count is not None:
         out["samples"] = sample_count
     return out

@@ -23,6 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.cli import formation_for
+from gcs.control.barrier import Obstacles
 from gcs.control.consensus import Leader, Limits
 from gcs.errors import GcsError, ParamError
 from gcs.formation_flight import FormationFlight, FormationPlan
@@ -68,13 +69,15 @@ class RunOutcome:
 class MissionExecutor:
     def __init__(self, gcs: GroundControl, plan: MissionPlan, recorder: Recorder, *, time_scale: float = 1.0,
                  phase: str | None = None, period: str | None = None,
-                 resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None):
+                 resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None,
+                 obstacles: Obstacles | None = None):
         self.gcs, self.plan, self.recorder = gcs, plan, recorder
         self.frame: FleetFrame = plan.frame
         self.time_scale = max(time_scale, 1e-3)
         self.phase, self.period = phase, period
         self.resume_from = {int(k): int(v) for k, v in (resume_from or {}).items()}
         self.on_flying = on_flying
+        self.obstacles = obstacles  # the known map: the formation's safety filter keeps clear of it
         self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
@@ -135,15 +138,14 @@ class MissionExecutor:
         wp = self._item_to_wp.get(sysid)
         if wp is None or v.mode != "MISSION" or not 0 <= v.mission_seq < len(wp):
             return False
-        return wp[v.mission_seq] >= 0 and v.mission_seq < len(wp) - 1
+        leg = self.plan.leg(sysid)
+        return 0 <= wp[v.mission_seq] < len(leg.waypoints_ne) and wp[v.mission_seq - 1] >= 0
 
     # -- survey and sampling legs (AUTO.MISSION) ----------------------------------------------------
     async def _upload_and_start(self, legs: list[VehicleLeg]) -> None:
         async def one(leg: VehicleLeg) -> None:
             first = self.resume_from.get(leg.sysid, 0)
-            items = leg.items(self.frame, first_waypoint=first)
-            wp = leg.work_item_index(items)
-            self._item_to_wp[leg.sysid] = [k + first if k >= 0 else k for k in wp]
+            items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first)
             await self.gcs.upload_mission(leg.sysid, items)
             v = self.gcs.vehicle(leg.sysid)
             if not v.armed:
@@ -168,7 +170,7 @@ class MissionExecutor:
                 v = self.gcs.vehicle(s)
                 wp = self._item_to_wp[s]
                 if v.mode == "MISSION" and 0 <= v.mission_seq < len(wp):
-                    done_wp = max(wp[v.mission_seq], 0) if v.mission_seq < len(wp) - 1 else len(leg.waypoints_ne)
+                    done_wp = max(wp[v.mission_seq], 0)  # the waypoint it flies towards: those before are done
                     if done_wp > self.reached.get(s, 0):
                         self.reached[s] = done_wp
                         last_move[s] = loop.time()
@@ -245,7 +247,8 @@ class MissionExecutor:
         done_m = float(self.resume_from.get(0, 0))
         reference, total_m = self._route_reference(route, alt, speed, done_m, join_s)
         limits = Limits(along_track_min_mps=None, speed_max_mps=max(1.5 * speed, speed + 3.0))
-        self._flight = FormationFlight(self.gcs, ids, FormationPlan(formation, reference, limits=limits),
+        self._flight = FormationFlight(self.gcs, ids, FormationPlan(formation, reference, limits=limits,
+                                                                    obstacles=self.obstacles),
                                        self.frame, time_scale=self.time_scale)
         duration_s = (join_s + (total_m - done_m) / speed + 5.0) / self.time_scale
 

@@ -35,39 +35,52 @@ class VehicleLeg:
     sample_at: list[int] = field(default_factory=list)  # waypoint indices with a water sample
     site_ids: list[int] = field(default_factory=list)  # parallel to sample_at
     hover_s: float = 0.0
+    transit_in: list[list[float]] = field(default_factory=list)  # detour points to the path start (transit alt)
+    transit_out: list[list[float]] = field(default_factory=list)  # detour points from the path end towards home
 
     def items(self, frame: FleetFrame, first_waypoint: int = 0) -> list[MissionItem]:
         """Mission items; first_waypoint > 0 resumes a leg at that waypoint."""
+        return self.build(frame, first_waypoint)[0]
+
+    def build(self, frame: FleetFrame, first_waypoint: int = 0) -> tuple[list[MissionItem], list[int]]:
+        """Mission items, and per item the leg waypoint it works towards (-1: takeoff and transit out;
+        len(waypoints): transit home after the work)."""
         wp = np.asarray(self.waypoints_ne, dtype=float).reshape(-1, 2)[first_waypoint:]
         lat, lon = self._geodetic(frame, wp)
         sample = dict(zip(self.sample_at, self.site_ids, strict=True))
         items = [MissionItem(M.MAV_CMD_NAV_TAKEOFF, math.nan, math.nan, self.transit_alt_m, frame=REL_ALT),
                  MissionItem(M.MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=self.speed_mps, param3=-1.0,
                              frame=M.MAV_FRAME_MISSION)]
+        index = [-1, -1]
+
+        def transit(points: list[list[float]], mark: int) -> None:
+            if points:
+                t_lat, t_lon = self._geodetic(frame, np.asarray(points, dtype=float).reshape(-1, 2))
+                for a, b in zip(t_lat, t_lon, strict=True):
+                    items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, a, b, self.transit_alt_m, frame=REL_ALT))
+                    index.append(mark)
+
         if len(wp):
+            transit(self.transit_in if first_waypoint == 0 else [], -1)
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[0], lon[0], self.transit_alt_m, frame=REL_ALT))
+            index.append(-1)
         for k in range(len(wp)):
             # A sampling waypoint must be reached exactly (PX4's default NAV_ACC_RAD is 10 m): param2.
             accept = SAMPLE_ACCEPTANCE_M if k + first_waypoint in sample else 0.0
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, param2=accept,
                                      frame=REL_ALT))
+            index.append(k + first_waypoint)
             if k + first_waypoint in sample:
                 items.append(MissionItem(CMD_SAMPLE_WATER, param1=self.hover_s, frame=M.MAV_FRAME_MISSION))
+                index.append(k + first_waypoint)
+        done = len(self.waypoints_ne)
+        if len(wp) and self.transit_out:
+            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[-1], lon[-1], self.transit_alt_m, frame=REL_ALT))
+            index.append(done)
+            transit(self.transit_out, done)
         items.append(MissionItem(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, frame=M.MAV_FRAME_MISSION))
-        return items
-
-    def work_item_index(self, items: list[MissionItem]) -> list[int]:
-        """For each mission item, the waypoint index (of this leg) it belongs to, or -1 before the work starts."""
-        out, k = [], -1
-        seen_transit = False
-        for it in items:
-            if it.command == M.MAV_CMD_NAV_WAYPOINT:
-                if not seen_transit:
-                    seen_transit = True
-                else:
-                    k += 1
-            out.append(k)
-        return out
+        index.append(done)
+        return items, index
 
     @staticmethod
     def _geodetic(frame: FleetFrame, wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

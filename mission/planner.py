@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from shapely.geometry import Polygon
 
+from gcs.control.barrier import Obstacles
 from gcs.frames import FleetFrame
 from gcs.state import VehicleState
 
@@ -33,6 +34,8 @@ class MissionLimits:
     min_battery: float = 0.3  # fraction
     stale_s: float = 3.0  # a vehicle not heard for this long is not available
     fence_ne: Polygon | None = None  # fleet frame, north/east
+    obstacles: Obstacles | None = None  # the known obstacle map in the fleet frame (2-D discs)
+    obstacle_clearance_m: float = 5.0  # waypoint legs keep at least this beyond an obstacle's radius
 
 
 @dataclass(frozen=True)
@@ -106,8 +109,91 @@ def _starts(sysids: Iterable[int], view: FleetView, frame: FleetFrame) -> dict[i
     return out
 
 
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = 0.0 if not ab.any() else float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def check_obstacle_clearance(plan: MissionPlan, starts: Mapping[int, np.ndarray], limits: MissionLimits) -> None:
+    """Every waypoint leg, from the vehicle's position through its path and back home, keeps clear of
+    the mapped obstacles. Heights are not trusted: an obstacle is taken as taller than any flight."""
+    obs = limits.obstacles
+    if obs is None or plan.kind == "patrol" and not plan.route_ne:
+        return
+    centres, radii = np.asarray(obs.pos_m)[:, :2], np.asarray(obs.radius_m, dtype=float)
+    margins = np.broadcast_to(np.asarray(obs.margin_m, dtype=float), radii.shape)
+    need = radii + margins + (limits.obstacle_clearance_m if plan.kind != "patrol" else 0.0)
+    polylines = {0: np.asarray(plan.route_ne, dtype=float)} if plan.kind == "patrol" else {
+        leg.sysid: np.vstack([starts[leg.sysid], *[np.asarray(x, dtype=float).reshape(-1, 2) for x in (
+            leg.transit_in, leg.waypoints_ne, leg.transit_out)], starts[leg.sysid]])
+        for leg in plan.legs if leg.waypoints_ne}
+    for sysid, line in polylines.items():
+        for a, b in zip(line[:-1], line[1:], strict=True):
+            for k in range(len(centres)):
+                d = _segment_distance(centres[k], a, b)
+                if d < need[k]:
+                    who = "the patrol route" if plan.kind == "patrol" else f"vehicle {sysid}'s flight"
+                    raise MissionValidationError(
+                        f"{who} passes {d:.1f} m from obstacle {k + 1} (radius {radii[k]:g} m at north "
+                        f"{centres[k][0]:.0f} m, east {centres[k][1]:.0f} m); it needs {need[k]:.1f} m: "
+                        "move the area or route away from it")
+
+
+def detour(a: np.ndarray, b: np.ndarray, centres: np.ndarray, need: np.ndarray, depth: int = 4) -> list[np.ndarray]:
+    """Points to insert between a and b so that the legs keep `need` from every disc centre.
+
+    The first blocking disc is passed on the side the straight leg already leans to, through the two
+    corners of a square around it (a leg between adjacent corners stays outside the disc); the pieces
+    are checked again. Good for sparse obstacles (masts, towers), not a maze planner.
+    """
+    if depth == 0:
+        return []
+    ab = b - a
+    length = float(np.linalg.norm(ab))
+    if length < 1e-6:
+        return []
+    blocked = [k for k in range(len(centres)) if _segment_distance(centres[k], a, b) < need[k]]
+    if not blocked:
+        return []
+    k = min(blocked, key=lambda j: float((centres[j] - a) @ ab))  # the first one along the leg
+    u = ab / length
+    n = np.array([-u[1], u[0]])
+    side = 1.0 if float((a - centres[k]) @ n) >= 0 else -1.0
+    r = need[k] * 1.05 + 1.0
+    corners = [centres[k] + side * r * n - r * u, centres[k] + side * r * n + r * u]
+    points = [*detour(a, corners[0], centres, need, depth - 1), corners[0]]
+    points += [*detour(corners[0], corners[1], centres, need, depth - 1), corners[1]]
+    return points + detour(corners[1], b, centres, need, depth - 1)
+
+
+def _add_detours(plan: MissionPlan, starts: Mapping[int, np.ndarray], limits: MissionLimits) -> None:
+    obs = limits.obstacles
+    if obs is None or plan.kind == "patrol":
+        return
+    centres = np.asarray(obs.pos_m)[:, :2]
+    radii = np.asarray(obs.radius_m, dtype=float)
+    need = radii + np.broadcast_to(np.asarray(obs.margin_m, dtype=float), radii.shape) + limits.obstacle_clearance_m
+    for leg in plan.legs:
+        if not leg.waypoints_ne:
+            continue
+        start, first, last = starts[leg.sysid], np.asarray(leg.waypoints_ne[0]), np.asarray(leg.waypoints_ne[-1])
+        leg.transit_in = [p.tolist() for p in detour(start, first, centres, need * 1.02)]
+        leg.transit_out = [p.tolist() for p in detour(last, start, centres, need * 1.02)]
+
+
 def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: FleetFrame,
                  limits: MissionLimits = MissionLimits()) -> MissionPlan:
+    """Plan a mission; transits from the vehicles to their work and back detour around mapped obstacles,
+    and the whole flight is then checked against the map (the work paths themselves are not moved)."""
+    plan, starts = _plan(spec, view, frame, limits)
+    _add_detours(plan, starts, limits)
+    check_obstacle_clearance(plan, starts, limits)
+    return plan
+
+
+def _plan(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: FleetFrame,
+          limits: MissionLimits) -> tuple[MissionPlan, dict[int, np.ndarray]]:
     _check_common(spec, limits)
     sysids = select_vehicles(spec.vehicles, view, limits)
     origin = (frame.lat_deg, frame.lon_deg, frame.alt_m)
@@ -126,7 +212,7 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
         legs = _match_paths(sysids, [np.asarray(p) for p in paths], starts)
         return MissionPlan("dust_monitoring", origin,
                            [VehicleLeg(s, p.tolist(), spec.altitude_m, layers[s], spec.speed_mps) for s, p in legs],
-                           extra={"area_ne": [list(map(float, c)) for c in area.exterior.coords]})
+                           extra={"area_ne": [list(map(float, c)) for c in area.exterior.coords]}), starts
 
     if isinstance(spec, WaterSpec):
         lonlat, props = geo.parse_sites(spec.sites)
@@ -150,7 +236,7 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
                                    hover_s=spec.hover_s))
         return MissionPlan("water_sampling", origin, legs,
                            extra={"sites": {int(i): [float(x) for x in p] for i, p in zip(site_ids, sites_ne,
-                                                                                           strict=True)}})
+                                                                                           strict=True)}}), starts
 
     # patrol: one reference route for the whole formation
     if spec.area is not None:
@@ -170,7 +256,7 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
     legs = [VehicleLeg(s, [], spec.altitude_m, layers[s], spec.speed_mps) for s in sysids]
     return MissionPlan("patrol", origin, legs, route_ne=route.tolist(),
                        extra={"formation": spec.formation, "spacing_m": spec.spacing_m, "laps": spec.laps,
-                              "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords})
+                              "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords}), starts
 
 
 def _site_ids(props: list[dict]) -> list[int]:
