@@ -52,6 +52,8 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--gcs-port", type=int, default=14550)
     p.add_argument("--officer", default="commander", help="name of the officer whose token is printed")
+    p.add_argument("--battery-mah", type=float, default=10000.0,
+                   help="battery capacity of the simulated quadrotors (BAT1_CAPACITY; 10 Ah flies ~30 min)")
 
 
 def add_officer_arguments(p: argparse.ArgumentParser) -> None:
@@ -157,7 +159,8 @@ def run_up(args: argparse.Namespace) -> int:
         token = add_officer(s, args.officer, "commander")
     engine.dispose()
     sim_cmd = [sys.executable, "-m", "autopilot_sim", "--vehicles", str(args.vehicles), "--world", args.world,
-               "--speedup", str(args.speedup), "--gcs-port", str(args.gcs_port), "--quiet"]
+               "--speedup", str(args.speedup), "--gcs-port", str(args.gcs_port),
+               "--param", f"BAT1_CAPACITY={args.battery_mah:g}", "--quiet"]
     sim = subprocess.Popen(sim_cmd, cwd=Path(__file__).resolve().parent.parent)
     base = f"http://{args.host}:{args.port}"
     print(f"""

@@ -50,9 +50,13 @@ class Service:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, vehicles: int, timeout_s: float = 60.0) -> None:
+        from api.serve import world_obstacle_map
+
+        obstacle_map = self.log_path.with_name("obstacles.geojson")
+        obstacle_map.write_text(json.dumps(world_obstacle_map(str(WORLD))))
         cmd = [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port), "--db", self.db_url,
                "--connect", f"udpin://127.0.0.1:{self.gcs_port}", "--time-scale", str(self.time_scale),
-               "--log-level", "info"]
+               "--map", str(obstacle_map), "--log-level", "info"]
         log = open(self.log_path, "a")  # noqa: SIM115 - the process owns it until stop()
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                      env={**os.environ, "MAVLINK20": "1"})

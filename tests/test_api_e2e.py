@@ -68,6 +68,8 @@ def test_bad_requests_get_clear_4xx(stack):
          "unknown vehicle 42"),
         (c.post("/missions", json={"type": "dust_monitoring", "vehicles": 9, "area": area}), 422,
          "need 9 healthy idle vehicles"),
+        (c.post("/missions", json={"type": "dust_monitoring", "vehicles": 1, "area": stack.polygon(130, 20, 170, 60)}),
+         422, "from obstacle 1"),
         (c.get("/missions/9999"), 404, "no mission 9999"),
         (c.get("/vehicles/77"), 404, "unknown vehicle 77"),
         (c.post("/fleet/commands", json={"action": "arm", "vehicles": [77]}), 404, "unknown vehicle 77"),
