@@ -224,7 +224,10 @@ class Service:
         def on_flying() -> None:
             self._set_status(mission_id, "flying", started=True, first_setpoint_ms=(loop.time() - submitted_at) * 1e3)
 
+        with self.sessions() as s:
+            last = s.scalar(select(func.max(Sample.time_s)).where(Sample.mission_id == mission_id))
         executor = MissionExecutor(self.gcs, plan, recorder, time_scale=self.settings.time_scale,
+                                   time_offset_s=0.0 if last is None else float(last) + 1.0,
                                    phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
                                    resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles)
         run = RunningMission(mission_id, plan.sysids, recorder, executor)

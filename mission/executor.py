@@ -41,6 +41,7 @@ WATER_INDICATORS = ("pH", "COD", "TP", "NH3N", "DO")
 SIM_PHASE_PARAM = {"before": ("SIM_PM25_PHASE", 0), "after": ("SIM_PM25_PHASE", 1)}
 SIM_PERIOD_PARAM = {"flood": ("SIM_WATER_PERIOD", 0), "normal": ("SIM_WATER_PERIOD", 1), "dry": ("SIM_WATER_PERIOD", 2)}
 TRACK_PERIOD_S = 0.5
+PATROL_RADIUS_M = 1.5
 
 
 @dataclass
@@ -70,7 +71,7 @@ class MissionExecutor:
     def __init__(self, gcs: GroundControl, plan: MissionPlan, recorder: Recorder, *, time_scale: float = 1.0,
                  phase: str | None = None, period: str | None = None,
                  resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None,
-                 obstacles: Obstacles | None = None):
+                 obstacles: Obstacles | None = None, time_offset_s: float = 0.0):
         self.gcs, self.plan, self.recorder = gcs, plan, recorder
         self.frame: FleetFrame = plan.frame
         self.time_scale = max(time_scale, 1e-3)
@@ -84,8 +85,14 @@ class MissionExecutor:
         self._item_to_wp: dict[int, list[int]] = {}
         self._unsubscribe: Callable[[], None] | None = None
         self._flight: FormationFlight | None = None
+        self._t0 = gcs.now()
+        self._time_offset_s = time_offset_s  # a resumed run continues the clock after the samples already stored
 
     # -- common -----------------------------------------------------------------------------------
+    def mission_time_s(self) -> float:
+        """Seconds of vehicle time since the run started (the GCS clock times the emulator's speedup):
+        one clock for every vehicle, so tracks of different vehicles line up."""
+        return (self.gcs.now() - self._t0) * self.time_scale + self._time_offset_s
     def _fleet_pos(self, sysid: int) -> np.ndarray:
         v = self.gcs.vehicle(sysid)
         if sysid not in self._origins:
@@ -117,7 +124,7 @@ class MissionExecutor:
             pos = self._fleet_pos(sysid)
         except GcsError:
             return
-        now = self.gcs.now()
+        now = self.mission_time_s()
         if name == "PM25" and self.plan.kind == "dust_monitoring":
             if self._working(sysid):
                 self.recorder.sample(SampleRecord(sysid, now, "PM25", float(msg.value), *map(float, pos)))
@@ -247,15 +254,17 @@ class MissionExecutor:
         done_m = float(self.resume_from.get(0, 0))
         reference, total_m = self._route_reference(route, alt, speed, done_m, join_s)
         limits = Limits(along_track_min_mps=None, speed_max_mps=max(1.5 * speed, speed + 3.0))
+        # 1.5 m radius per UAV: the safety filter keeps at least ~3 m between airframes.
         self._flight = FormationFlight(self.gcs, ids, FormationPlan(formation, reference, limits=limits,
-                                                                    obstacles=self.obstacles),
+                                                                    obstacles=self.obstacles,
+                                                                    vehicle_radius_m=PATROL_RADIUS_M),
                                        self.frame, time_scale=self.time_scale)
         duration_s = (join_s + (total_m - done_m) / speed + 5.0) / self.time_scale
 
         async def track() -> None:
             t0 = loop.time()
             while True:
-                now = self.gcs.now()
+                now = self.mission_time_s()
                 for s in ids:
                     with contextlib.suppress(GcsError):
                         p = self._fleet_pos(s)
