@@ -42,6 +42,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", default=None, metavar="GEOJSON",
                    help="known obstacles (FeatureCollection of Points with radius_m, or Polygons): missions are "
                         "checked against them and formations avoid them")
+    p.add_argument("--geofence", default=None, metavar="GEOJSON",
+                   help="a Polygon (lon/lat) every mission must stay inside")
     p.add_argument("--log-level", default="warning")
 
 
@@ -75,8 +77,14 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
 
     if args.map:
         obstacle_map = json.loads(Path(args.map).read_text())
+    fence = json.loads(Path(args.geofence).read_text()) if args.geofence else None
+    if fence is not None:
+        from mission.geo import parse_area
+
+        parse_area(fence)  # a bad fence stops the service at start, not at the first mission
     return ServiceSettings(db_url=args.db, gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
-                           time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map)
+                           time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map,
+                           geofence=fence)
 
 
 def world_path(world: str) -> Path:
@@ -116,7 +124,12 @@ def _uvicorn(args: argparse.Namespace, settings) -> int:
 
 def run_serve(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
-    return _uvicorn(args, _settings(args))
+    try:
+        settings = _settings(args)
+    except (OSError, ValueError) as exc:  # unreadable or invalid --map / --geofence
+        print(f"uavcluster serve: {exc}", file=sys.stderr)
+        return 2
+    return _uvicorn(args, settings)
 
 
 def run_officer(args: argparse.Namespace) -> int:

@@ -27,6 +27,7 @@ from gcs.formation_flight import FormationFlight, FormationPlan
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from gcs.obstacle_map import load_geojson
+from mission import geo
 from mission.errors import MissionError, MissionValidationError
 from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
 from mission.executor import MissionExecutor, SampleRecord
@@ -60,6 +61,7 @@ class ServiceSettings:
     origin: tuple[float, float, float] | None = None  # fleet frame; default: home of the lowest sysid
     limits: MissionLimits = field(default_factory=MissionLimits)
     obstacle_map: dict | None = None  # GeoJSON FeatureCollection (gcs.obstacle_map), checked and avoided
+    geofence: dict | None = None  # GeoJSON Polygon (lon/lat): every mission stays inside it
 
 
 class DbRecorder:
@@ -161,7 +163,8 @@ class Service:
             obstacles = None
             if self.settings.obstacle_map:
                 obstacles = load_geojson(self.settings.obstacle_map, self.frame())
-            self._limits = dataclasses.replace(self.settings.limits, obstacles=obstacles)
+            fence = geo.area_to_local(self.settings.geofence, self.frame()) if self.settings.geofence else None
+            self._limits = dataclasses.replace(self.settings.limits, obstacles=obstacles, fence_ne=fence)
         return self._limits
 
     def vehicle_snapshot(self, sysid: int) -> dict:
