@@ -21,6 +21,8 @@ from .errors import MissionValidationError
 from .plan import MissionPlan, VehicleLeg, assign_layers
 from .spec import DustSpec, MissionBase, PatrolSpec, WaterSpec
 
+STRIP_GAP_M = 10.0  # neighbouring survey strips end their lines this far apart (no shared turn points)
+
 
 @dataclass(frozen=True)
 class MissionLimits:
@@ -101,6 +103,7 @@ def _check_area(area: Polygon, limits: MissionLimits) -> None:
 
 
 def _starts(sysids: Iterable[int], view: FleetView, frame: FleetFrame) -> dict[int, np.ndarray]:
+    """Where each vehicle is now (fleet frame, north/east): its flight starts there."""
     out = {}
     for s in sysids:
         v = view.vehicles[s]
@@ -109,13 +112,19 @@ def _starts(sysids: Iterable[int], view: FleetView, frame: FleetFrame) -> dict[i
     return out
 
 
+def _homes(sysids: Iterable[int], view: FleetView, frame: FleetFrame) -> dict[int, np.ndarray]:
+    """Where each vehicle's RTL ends: its home (not where it is; it may be returning from another job)."""
+    return {s: (frame.vehicle_origin(view.vehicles[s]) + view.vehicles[s].home_ned_m)[:2] for s in sysids}
+
+
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     ab = b - a
     t = 0.0 if not ab.any() else float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
-def check_obstacle_clearance(plan: MissionPlan, starts: Mapping[int, np.ndarray], limits: MissionLimits) -> None:
+def check_obstacle_clearance(plan: MissionPlan, starts: Mapping[int, np.ndarray], limits: MissionLimits,
+                             homes: Mapping[int, np.ndarray] | None = None) -> None:
     """Every waypoint leg, from the vehicle's position through its path and back home, keeps clear of
     the mapped obstacles. Heights are not trusted: an obstacle is taken as taller than any flight."""
     obs = limits.obstacles
@@ -126,7 +135,7 @@ def check_obstacle_clearance(plan: MissionPlan, starts: Mapping[int, np.ndarray]
     need = radii + margins + (limits.obstacle_clearance_m if plan.kind != "patrol" else 0.0)
     polylines = {0: np.asarray(plan.route_ne, dtype=float)} if plan.kind == "patrol" else {
         leg.sysid: np.vstack([starts[leg.sysid], *[np.asarray(x, dtype=float).reshape(-1, 2) for x in (
-            leg.transit_in, leg.waypoints_ne, leg.transit_out)], starts[leg.sysid]])
+            leg.transit_in, leg.waypoints_ne, leg.transit_out)], (homes or starts)[leg.sysid]])
         for leg in plan.legs if leg.waypoints_ne}
     for sysid, line in polylines.items():
         for a, b in zip(line[:-1], line[1:], strict=True):
@@ -167,19 +176,33 @@ def detour(a: np.ndarray, b: np.ndarray, centres: np.ndarray, need: np.ndarray, 
     return points + detour(corners[1], b, centres, need, depth - 1)
 
 
-def _add_detours(plan: MissionPlan, starts: Mapping[int, np.ndarray], limits: MissionLimits) -> None:
+def _add_detours(plan: MissionPlan, starts: Mapping[int, np.ndarray], homes: Mapping[int, np.ndarray],
+                 limits: MissionLimits) -> None:
+    """Detour waypoints around mapped obstacles: on the transit out, between sampling sites (their
+    indices move up), and on the way home. Survey lines are not bent: a line through an obstacle
+    is refused by the clearance check instead (a bent lane would leave a gap in the map)."""
     obs = limits.obstacles
     if obs is None or plan.kind == "patrol":
         return
     centres = np.asarray(obs.pos_m)[:, :2]
     radii = np.asarray(obs.radius_m, dtype=float)
-    need = radii + np.broadcast_to(np.asarray(obs.margin_m, dtype=float), radii.shape) + limits.obstacle_clearance_m
+    need = 1.02 * (radii + np.broadcast_to(np.asarray(obs.margin_m, dtype=float), radii.shape)
+                   + limits.obstacle_clearance_m)
     for leg in plan.legs:
         if not leg.waypoints_ne:
             continue
-        start, first, last = starts[leg.sysid], np.asarray(leg.waypoints_ne[0]), np.asarray(leg.waypoints_ne[-1])
-        leg.transit_in = [p.tolist() for p in detour(start, first, centres, need * 1.02)]
-        leg.transit_out = [p.tolist() for p in detour(last, start, centres, need * 1.02)]
+        wp = [np.asarray(p, dtype=float) for p in leg.waypoints_ne]
+        if plan.kind == "water_sampling":
+            path, where = [wp[0]], [0]
+            for a, b in zip(wp[:-1], wp[1:], strict=True):
+                path += detour(a, b, centres, need)
+                where.append(len(path))
+                path.append(b)
+            leg.waypoints_ne = [p.tolist() for p in path]
+            leg.sample_at = [where[i] for i in leg.sample_at]
+            wp = path
+        leg.transit_in = [p.tolist() for p in detour(starts[leg.sysid], wp[0], centres, need)]
+        leg.transit_out = [p.tolist() for p in detour(wp[-1], homes[leg.sysid], centres, need)]
 
 
 def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: FleetFrame,
@@ -187,8 +210,9 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
     """Plan a mission; transits from the vehicles to their work and back detour around mapped obstacles,
     and the whole flight is then checked against the map (the work paths themselves are not moved)."""
     plan, starts = _plan(spec, view, frame, limits)
-    _add_detours(plan, starts, limits)
-    check_obstacle_clearance(plan, starts, limits)
+    homes = _homes(plan.sysids, view, frame)
+    _add_detours(plan, starts, homes, limits)
+    check_obstacle_clearance(plan, starts, limits, homes)
     return plan
 
 
@@ -208,7 +232,8 @@ def _plan(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: Fleet
     if isinstance(spec, DustSpec):
         area = geo.area_to_local(spec.area, frame)
         _check_area(area, limits)
-        paths = planning.coverage_paths(area, len(sysids), spec.spacing_m, start_ne=centre)
+        paths = planning.coverage_paths(area, len(sysids), spec.spacing_m, start_ne=centre,
+                                        strip_gap_m=STRIP_GAP_M)
         legs = _match_paths(sysids, [np.asarray(p) for p in paths], starts)
         return MissionPlan("dust_monitoring", origin,
                            [VehicleLeg(s, p.tolist(), spec.altitude_m, layers[s], spec.speed_mps) for s, p in legs],

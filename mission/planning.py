@@ -216,7 +216,7 @@ class _Sweep:
 
 
 def coverage_paths(area_ne: Polygon, n_uavs: int, spacing_m: float,
-                   start_ne: Sequence[float] | np.ndarray | None = None) -> list[np.ndarray]:
+                   start_ne: Sequence[float] | np.ndarray | None = None, strip_gap_m: float = 0.0) -> list[np.ndarray]:
     """Lawnmower coverage of area_ne split between n_uavs UAVs with balanced path lengths.
 
     Returns n_uavs paths, each an (M_i, 2) array of (north, east) waypoints. start_ne is None, one
@@ -224,6 +224,8 @@ def coverage_paths(area_ne: Polygon, n_uavs: int, spacing_m: float,
     per-UAV start points (strips are assigned to UAVs to minimise the total distance to their first
     waypoints, and path i starts near start_ne[i]). Path lengths exclude the transit from the start.
     Over a notch of a non-convex area, the transit between two cells of one strip is a straight leg.
+    strip_gap_m > 0 ends the lines of neighbouring strips that far apart (each side gives up half):
+    without it two UAVs can turn at the same shared point of a strip boundary at the same time.
     """
     if not isinstance(area_ne, Polygon) or area_ne.is_empty or area_ne.area <= 0:
         raise MissionValidationError("coverage needs a non-empty Polygon area")
@@ -239,7 +241,10 @@ def coverage_paths(area_ne: Polygon, n_uavs: int, spacing_m: float,
         raise MissionValidationError(f"start_ne must be one point or {n_uavs} points, got {len(starts)}")
     sweep = _Sweep(area_ne, spacing_m)
     cuts = _balanced_cuts(sweep, n_uavs)
-    strips = list(zip(cuts[:-1], cuts[1:], strict=True))
+    half_gap = 0.5 * max(float(strip_gap_m), 0.0)
+    umin, umax = sweep.u_range
+    strips = [(c0 + (half_gap if c0 > umin + 1e-9 else 0.0), c1 - (half_gap if c1 < umax - 1e-9 else 0.0))
+              for c0, c1 in zip(cuts[:-1], cuts[1:], strict=True)]
     if starts is None or len(starts) == 1:
         return [sweep.strip_path(c0, c1, starts, route_transits=True) for c0, c1 in strips]
     # Per-UAV starts: assign strips to UAVs by the distance from each start to each strip's nearest corner.

@@ -142,3 +142,26 @@ def test_qgc_plan_export():
     assert [it["doJumpId"] for it in items] == list(range(1, len(items) + 1))
     wp = [it for it in items if it["command"] == M.MAV_CMD_NAV_WAYPOINT]
     assert all(math.isfinite(it["params"][4]) and 30 < it["params"][4] < 31 for it in wp)
+
+
+def test_water_route_detours_between_sites_and_keeps_sample_indices():
+    sites = {"type": "MultiPoint", "coordinates": [lonlat(-100, -10), lonlat(-100, 60)]}
+    obstacle = Obstacles(np.array([[-100.0, 25.0]]), np.array([4.0]))  # between the two sites
+    plan = plan_mission(WaterSpec(vehicles=1, sites=sites), view(n=1), FRAME, MissionLimits(obstacles=obstacle))
+    leg = plan.legs[0]
+    assert len(leg.waypoints_ne) > 2, "a detour between the sites"
+    samples = [leg.waypoints_ne[k] for k in leg.sample_at]
+    assert sorted(round(p[1]) for p in samples) == [-10, 60] and all(round(p[0]) == -100 for p in samples)
+    items = leg.items(FRAME)
+    assert sum(it.command == M.MAV_CMD_USER_1 for it in items) == 2
+
+
+def test_return_leg_is_checked_to_home_not_to_where_the_vehicle_is():
+    # The vehicle is still out at (240, 72) returning from another job; its home is the origin, and the
+    # obstacle sits on the straight line home from the survey's end.
+    far = view(n=1, changes={1: {"pos_ned_m": np.array([240.0, 72.0, -20.0])}})
+    spec = DustSpec(vehicles=1, area=polygon(200, 60, 300, 120), spacing_m=20)
+    end = np.array(plan_mission(spec, far, FRAME).legs[0].waypoints_ne[-1])
+    obstacle = Obstacles((end / 2)[None], np.array([5.0]))
+    leg = plan_mission(spec, far, FRAME, MissionLimits(obstacles=obstacle)).legs[0]
+    assert leg.transit_out, "the way home detours"
