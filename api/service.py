@@ -167,6 +167,12 @@ class Service:
             self._limits = dataclasses.replace(self.settings.limits, obstacles=obstacles, fence_ne=fence)
         return self._limits
 
+    def safe_return_alt_m(self) -> float:
+        """Above the tallest mapped obstacle (its height_m) by 5 m: an unplanned RTL flies straight home."""
+        heights = [float(f.get("properties", {}).get("height_m") or 0.0)
+                   for f in (self.settings.obstacle_map or {}).get("features", [])]
+        return max(heights, default=-5.0) + 5.0
+
     def vehicle_snapshot(self, sysid: int) -> dict:
         v = self.gcs.state.vehicle(sysid)
         if v is None:
@@ -232,7 +238,8 @@ class Service:
         executor = MissionExecutor(self.gcs, plan, recorder, time_scale=self.settings.time_scale,
                                    time_offset_s=0.0 if last is None else float(last) + 1.0,
                                    phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
-                                   resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles)
+                                   resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles,
+                                   safe_return_alt_m=self.safe_return_alt_m())
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
         run.task = asyncio.create_task(self._run(run, plan))
@@ -260,7 +267,7 @@ class Service:
             self._set_status(mid, "failed", message=str(exc), finished=True)
             self.metrics.missions_finished.labels(plan.kind, "failed").inc()
             with contextlib.suppress(GcsError):
-                await self.gcs.cluster_rtl(run.sysids)
+                await self.gcs.cluster_rtl(run.sysids, min_alt_m=self.safe_return_alt_m())
         except Exception as exc:  # a bug: keep the service up, say so in the mission
             log.exception("mission %s crashed", mid)
             self.flush()

@@ -430,7 +430,8 @@ class GroundControl:
         results = await asyncio.gather(*(one(k, s) for k, s in enumerate(ids)))
         return {r.sysid: r for r in results}
 
-    async def cluster_rtl(self, sysids: Iterable[int], layer_m: float = 5.0) -> dict[int, Outcome]:
+    async def cluster_rtl(self, sysids: Iterable[int], layer_m: float = 5.0, min_alt_m: float = 0.0
+                          ) -> dict[int, Outcome]:
         """RTL for a cluster: each vehicle returns on its own altitude layer.
 
         PX4's RTL climbs to RTL_RETURN_ALT and flies straight home; a cluster doing that at one
@@ -439,7 +440,7 @@ class GroundControl:
         """
         ids = list(dict.fromkeys(sysids))
         base = max((self.vehicle(s).relative_alt_m for s in ids if s in self.state.vehicles), default=10.0)
-        base = 10.0 if math.isnan(base) else base
+        base = max(10.0 if math.isnan(base) else base, min_alt_m)  # min_alt_m: e.g. above the tallest obstacle
         outcomes: dict[int, Outcome] = {}
         for k, s in enumerate(ids):
             try:

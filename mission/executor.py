@@ -71,7 +71,7 @@ class MissionExecutor:
     def __init__(self, gcs: GroundControl, plan: MissionPlan, recorder: Recorder, *, time_scale: float = 1.0,
                  phase: str | None = None, period: str | None = None,
                  resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None,
-                 obstacles: Obstacles | None = None, time_offset_s: float = 0.0):
+                 obstacles: Obstacles | None = None, time_offset_s: float = 0.0, safe_return_alt_m: float = 0.0):
         self.gcs, self.plan, self.recorder = gcs, plan, recorder
         self.frame: FleetFrame = plan.frame
         self.time_scale = max(time_scale, 1e-3)
@@ -79,6 +79,7 @@ class MissionExecutor:
         self.resume_from = {int(k): int(v) for k, v in (resume_from or {}).items()}
         self.on_flying = on_flying
         self.obstacles = obstacles  # the known map: the formation's safety filter keeps clear of it
+        self.safe_return_alt_m = safe_return_alt_m  # an unplanned return (abort) climbs above the map first
         self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
@@ -287,7 +288,7 @@ class MissionExecutor:
                 await tracker
         self.recorder.progress(1.0, {"0": int(total_m)})
         await self._flight.disengage()
-        await self.gcs.cluster_rtl(ids)
+        await self.gcs.cluster_rtl(ids, min_alt_m=self.safe_return_alt_m)
         out = RunOutcome(completed=[s for s in ids if s not in stats.dropped])
         out.lost = {s: f"vehicle {s} dropped out of the formation" for s in stats.dropped}
         return out
@@ -309,4 +310,4 @@ class MissionExecutor:
             self._flight.stop()
             with contextlib.suppress(GcsError):
                 await self._flight.disengage()
-        await self.gcs.cluster_rtl(self.plan.sysids)
+        await self.gcs.cluster_rtl(self.plan.sysids, min_alt_m=self.safe_return_alt_m)
