@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from mission.plan import qgc_plan
 from mission.spec import MissionSpec
 
-from .auth import AuthError, Principal, authenticate
+from .auth import AuthError, Principal
 from .service import FLEET_ACTIONS, Service, ServiceError, ServiceSettings
 
 
@@ -48,12 +48,11 @@ def _validation_message(exc: RequestValidationError) -> str:
     return "; ".join(parts) or "invalid request"
 
 
-def principal(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
-    with request.app.state.service.sessions() as s:
-        return authenticate(s, authorization)
+async def principal(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
+    return request.app.state.service.authenticate(authorization)
 
 
-def commander(who: Annotated[Principal, Depends(principal)]) -> Principal:
+async def commander(who: Annotated[Principal, Depends(principal)]) -> Principal:
     if not who.may_command:
         raise AuthError(403, f"officer {who.name!r} is an observer: commanding needs the commander role")
     return who
@@ -172,12 +171,12 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         return JSONResponse(body)
 
     @v1.get("/dust/comparison", tags=["results"])
-    def dust_comparison(before: int, after: int, _who: Observer) -> dict:
-        return svc.dust_comparison(before, after).result
+    async def dust_comparison(before: int, after: int, _who: Observer) -> dict:
+        return (await svc.dust_comparison(before, after)).result
 
     @v1.get("/dust/comparison.png", tags=["results"])
-    def dust_comparison_png(before: int, after: int, _who: Observer) -> Response:
-        media, data = svc.dust_comparison(before, after).artifacts["map.png"]
+    async def dust_comparison_png(before: int, after: int, _who: Observer) -> Response:
+        media, data = (await svc.dust_comparison(before, after)).artifacts["map.png"]
         return Response(data, media_type=media)
 
     @v1.get("/watersheds/{name}/evaluation", tags=["results"])
@@ -210,8 +209,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
     async def telemetry(ws: WebSocket, token: str | None = None, rate_hz: float = 2.0):
         header = ws.headers.get("authorization") or (f"Bearer {token}" if token else None)
         try:
-            with svc.sessions() as s:
-                authenticate(s, header)
+            svc.authenticate(header)
         except AuthError as exc:
             await ws.close(code=1008, reason=exc.message)
             return

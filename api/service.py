@@ -14,7 +14,10 @@ import dataclasses
 import datetime as dt
 import logging
 import math
+import multiprocessing
+import time
 from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,13 +38,14 @@ from mission.plan import MissionPlan
 from mission.planner import FleetView, MissionLimits, plan_mission
 from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
-from .auth import Principal
+from .auth import Principal, authenticate, hash_token
 from .db import Artifact, AuditEntry, Mission, MissionResult, Sample, make_engine, session_factory, utcnow
 from .metrics import Metrics
 
 log = logging.getLogger("api")
 ACTIVE = ("queued", "planning", "flying", "evaluating")
 FLUSH_PERIOD_S = 0.5
+TOKEN_CACHE_S = 5.0
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
 
 
@@ -102,6 +106,8 @@ class Service:
         self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
         self._frame: FleetFrame | None = None
         self._limits: MissionLimits | None = None
+        self._evaluator: ProcessPoolExecutor | None = None
+        self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)
         self._flusher: asyncio.Task | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------
@@ -125,6 +131,8 @@ class Service:
                 await self._flusher
         self.flush()
         await self.gcs.close()
+        if self._evaluator is not None:
+            self._evaluator.shutdown(cancel_futures=True)
         self.engine.dispose()
 
     def recover(self) -> int:
@@ -187,6 +195,21 @@ class Service:
 
     def vehicles(self) -> list[dict]:
         return [self.vehicle_snapshot(v.sysid) for v in sorted(self.gcs.vehicles(), key=lambda v: v.sysid)]
+
+    def authenticate(self, authorization: str | None) -> Principal:
+        """Bearer token -> officer, cached for TOKEN_CACHE_S (a database lookup per request costs more than
+        the request); a revoked token stops working within that time."""
+        key = hash_token(authorization or "")
+        hit = self._principals.get(key)
+        now = time.monotonic()
+        if hit is not None and hit[0] > now:
+            return hit[1]
+        with self.sessions() as s:
+            who = authenticate(s, authorization)
+        if len(self._principals) > 10_000:
+            self._principals.clear()
+        self._principals[key] = (now + TOKEN_CACHE_S, who)
+        return who
 
     # -- audit -------------------------------------------------------------------------------------
     def audit(self, who: Principal | str, action: str, target: str, detail: dict, outcome: str) -> None:
@@ -253,7 +276,7 @@ class Service:
             if not outcome.completed:
                 raise MissionError("; ".join(outcome.lost.values()) or "no vehicle completed its work")
             self._set_status(mid, "evaluating", progress=1.0)
-            evaluation = self._evaluate(mid, plan)
+            evaluation = await self._evaluate(mid, plan)
             self._store_result(mid, evaluation)
             note = "" if not outcome.lost else "partial: " + "; ".join(outcome.lost.values())
             self._set_status(mid, "done", message=note, finished=True)
@@ -275,7 +298,14 @@ class Service:
         finally:
             self.running.pop(mid, None)
 
-    def _evaluate(self, mission_id: int, plan: MissionPlan) -> Evaluation:
+    async def _off_loop(self, fn, *args):
+        """Run pure evaluation in a worker process: map fitting and PNG rendering take hundreds of
+        milliseconds, which on the event loop would stall the GCS and every request."""
+        if self._evaluator is None:
+            self._evaluator = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        return await asyncio.get_running_loop().run_in_executor(self._evaluator, fn, *args)
+
+    async def _evaluate(self, mission_id: int, plan: MissionPlan) -> Evaluation:
         with self.sessions() as s:
             m = s.get(Mission, mission_id)
             spec = dict(m.spec)
@@ -283,7 +313,7 @@ class Service:
             before = None
             if m.kind == "dust_monitoring" and spec.get("compare_with"):
                 before = self._dust_survey_of(s, int(spec["compare_with"]))
-        return evaluate_mission(plan, spec, samples, before_samples=before)
+        return await self._off_loop(evaluate_mission, plan, spec, samples, before)
 
     def _dust_survey_of(self, s: Session, mission_id: int) -> tuple[dict, MissionPlan, dict] | None:
         m = s.get(Mission, mission_id)
@@ -444,7 +474,7 @@ class Service:
                 raise ServiceError(404, f"no mission {mission_id}")
             return MissionPlan.from_dict(m.plan)
 
-    def dust_comparison(self, before_id: int, after_id: int) -> Evaluation:
+    async def dust_comparison(self, before_id: int, after_id: int) -> Evaluation:
         with self.sessions() as s:
             for mid, phase in ((before_id, "before"), (after_id, "after")):
                 m = s.get(Mission, mid)
@@ -456,8 +486,11 @@ class Service:
                     raise ServiceError(409, f"mission {mid} is {m.status}, not done")
             after = s.get(Mission, after_id)
             before = self._dust_survey_of(s, before_id)
-            return evaluate_mission(MissionPlan.from_dict(after.plan), dict(after.spec),
-                                    self._sample_arrays(s, after_id), before_samples=before)
+            args = (MissionPlan.from_dict(after.plan), dict(after.spec), self._sample_arrays(s, after_id), before)
+        try:
+            return await self._off_loop(evaluate_mission, *args)
+        except MissionError as exc:
+            raise ServiceError(422, str(exc)) from exc
 
     def watershed(self, name: str) -> dict:
         with self.sessions() as s:

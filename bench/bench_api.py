@@ -5,9 +5,10 @@ its latency is measured from that due time to the end of the response. --clients
 on its own keep-alive connection, take due reads from one queue; when the service cannot keep up
 and all readers are busy, due reads wait, and the wait shows up in the latency instead of
 silently lowering the offered rate (no coordinated omission). Reads are a fixed mix of GET
-/api/v1/vehicles, /vehicles/{id}, /missions, /missions/{id} and /healthz, sent with async httpx
-or, with --client lean, a minimal HTTP/1.1 client (httpx costs ~1 ms of CPU per request, which on
-a 2-core machine is a large share of the cores the service is being measured on).
+/api/v1/vehicles, /vehicles/{id}, /missions, /missions/{id} and /healthz, sent by default with a
+minimal keep-alive HTTP/1.1 client (--client lean), or with async httpx (--client httpx); httpx
+costs ~1 ms of CPU per request, which on a 2-core machine is a large share of the cores the
+service is being measured on.
 
 During the run --submissions small missions are POSTed, spread evenly over the run, each on its
 own idle vehicle: water sampling of one demo-world site near home (sites 9-12), then PM2.5
@@ -67,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="length of the load")
     p.add_argument("--clients", type=int, default=32, help="concurrent HTTP connections")
     p.add_argument("--submissions", type=int, default=5, help="missions POSTed during the run")
-    p.add_argument("--client", choices=("httpx", "lean"), default="httpx",
+    p.add_argument("--client", choices=("httpx", "lean"), default="lean",
                    help="HTTP client of the reads: httpx (async), or lean (a minimal keep-alive HTTP/1.1 client "
                         "that keeps the client's own CPU off a small machine; submissions always use httpx)")
     p.add_argument("--seed", type=int, default=0, help="seed of the read mix")
