@@ -48,6 +48,33 @@ def _validation_message(exc: RequestValidationError) -> str:
     return "; ".join(parts) or "invalid request"
 
 
+class MetricsMiddleware:
+    """Request counts and latency per route template; plain ASGI (BaseHTTPMiddleware costs more per request)."""
+
+    def __init__(self, app, metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_wrapper(message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            path = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.requests.labels(scope["method"], path, str(status)).inc()
+            self.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+
+
 async def principal(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
     return request.app.state.service.authenticate(authorization)
 
@@ -91,15 +118,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         msg = _validation_message(exc)
         return JSONResponse({"detail": msg}, status_code=400 if msg.startswith("malformed JSON") else 422)
 
-    @app.middleware("http")
-    async def _measure(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        svc.metrics.requests.labels(request.method, path, str(response.status_code)).inc()
-        svc.metrics.latency.labels(path).observe(time.perf_counter() - t0)
-        return response
+    app.add_middleware(MetricsMiddleware, metrics=svc.metrics)
 
     v1 = APIRouter(prefix="/api/v1")
 
