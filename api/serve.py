@@ -41,7 +41,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="fleet frame origin LAT,LON,ALT (default: home of the lowest vehicle id)")
     p.add_argument("--map", default=None, metavar="GEOJSON",
                    help="known obstacles (FeatureCollection of Points with radius_m, or Polygons): missions are "
-                        "checked against them and formations avoid them")
+                        "checked against them and formations avoid them; world:demo takes a bundled world's")
     p.add_argument("--geofence", default=None, metavar="GEOJSON",
                    help="a Polygon (lon/lat) every mission must stay inside")
     p.add_argument("--log-level", default="warning")
@@ -75,7 +75,9 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
 
     from .service import ServiceSettings
 
-    if args.map:
+    if args.map and args.map.startswith("world:"):  # the obstacles of one of the emulator's bundled worlds
+        obstacle_map = world_obstacle_map(args.map.removeprefix("world:"))
+    elif args.map:
         obstacle_map = json.loads(Path(args.map).read_text())
     fence = json.loads(Path(args.geofence).read_text()) if args.geofence else None
     if fence is not None:

@@ -10,7 +10,7 @@ services:
       dockerfile: docker/Dockerfile
     image: uav-cluster:latest
     command: ["serve", "--host", "0.0.0.0", "--port", "8000",
-              "--connect", "udpin://0.0.0.0:14550", "--db", "sqlite:////data/uavcluster.db"]
+              "--connect", "udpin://0.0.0.0:14550", "--db", "sqlite:////data/uavcluster.db", "--map", "world:demo"]
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
@@ -40,7 +40,7 @@ services:
       - >-
         gcs=$$(getent ahostsv4 service | awk 'NR == 1 {print $$1}');
         [ -n "$$gcs" ] || { echo "sim: cannot resolve the host 'service'" >&2; exit 1; };
-        exec uavcluster sim --vehicles 5 --world demo --gcs-host "$$gcs" --gcs-port 14550
+        exec uavcluster sim --vehicles 5 --world demo --gcs-host "$$gcs" --gcs-port 14550 --param BAT1_CAPACITY=10000
     restart: unless-stopped
 
 volumes:
