@@ -60,11 +60,11 @@ def _watch(client, mission_id: int, stream) -> dict:
     from tqdm import tqdm
 
     with tqdm(total=100, desc=f"mission {mission_id}", unit="%", file=stream,
-              bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
+              bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}") as bar:
         while True:
             m = client.get(f"/missions/{mission_id}").raise_for_status().json()
             bar.n = round(100 * m["progress"])
-            bar.set_postfix_str(f"{m['status']}, {m.get('samples', 0)} samples")
+            bar.set_description_str(f"mission {mission_id} {m['status']:<10} {m.get('samples', 0):>5} samples")
             if m["status"] in TERMINAL:
                 return m
             time.sleep(0.5)
