@@ -243,8 +243,11 @@ class MissionExecutor:
         if self.on_flying:
             self.on_flying()
         loop = asyncio.get_running_loop()
+        # Vehicles already flying (e.g. still returning from the last mission) are taken over as
+        # they are: the formation's reference brings them to the patrol altitude.
+        took_off = [s for s in ids if s not in airborne]
         deadline = loop.time() + 60.0 / self.time_scale + 20.0
-        while not all(self.gcs.vehicle(s).relative_alt_m > alt - 2.0 for s in ids):
+        while not all(self.gcs.vehicle(s).relative_alt_m > alt - 2.0 for s in took_off):
             if loop.time() > deadline:
                 raise MissionError("patrol: the vehicles did not reach their altitude in time")
             await asyncio.sleep(0.1)
