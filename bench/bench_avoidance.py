@@ -307,6 +307,8 @@ class World:
     moving_pos: np.ndarray  # (R, M, 2)
     moving_vel: np.ndarray  # (R, M, 2)
     moving_r: np.ndarray  # (M,)
+    guide: GuideField | None = None
+    uav_index: np.ndarray | None = None  # (n,) index within the round (its goal in the guide)
 
 
 @dataclass
@@ -322,11 +324,112 @@ def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
 
 
-def nominal_velocity(pos: np.ndarray, goal: np.ndarray, uav: dict) -> np.ndarray:
-    d_vec = goal - pos
-    d = np.linalg.norm(d_vec, axis=1, keepdims=True)
+class GuideField:
+    """The static map's shortest-path guidance, the same for every method: for each goal a
+    path-distance field (Dijkstra on an 8-connected 0.5 m grid over the arena; cells within
+    r_uav + CTRL_MARGIN_M + 0.2 m of a static cylinder cost 40x, a 1 m band around that up to 3x,
+    so paths keep off the cylinders and pass only gaps the generator's sanity rule calls open).
+    A UAV's guide direction is the negative gradient of its goal's field, bilinearly interpolated;
+    within 1.5 m of the goal it is the straight line. Moving obstacles and other UAVs are NOT in
+    it: avoiding them is what the methods are compared on."""
+
+    cell_m = 0.5
+
+    def __init__(self, static: np.ndarray, goals: np.ndarray, arena: dict, r_uav: float) -> None:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        self.x0, self.y0 = arena["x_min"], arena["y_min"]
+        xs = np.arange(arena["x_min"], arena["x_max"] + 1e-9, self.cell_m)
+        ys = np.arange(arena["y_min"], arena["y_max"] + 1e-9, self.cell_m)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        clear = np.full(gx.shape, np.inf)
+        for x, y, r in static:
+            clear = np.minimum(clear, np.hypot(gx - x, gy - y) - r)
+        c = clear - (r_uav + CTRL_MARGIN_M + 0.2)
+        cost = np.where(c < 0, 40.0, 1.0 + 2.0 * np.clip(1.0 - c, 0.0, 1.0)).ravel()
+        shape = gx.shape
+        ids = np.arange(gx.size).reshape(shape)
+        rows, cols, w = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            a = ids[max(0, -di): shape[0] - max(0, di), max(0, -dj): shape[1] - max(0, dj)]
+            b = ids[max(0, di): shape[0] + min(0, di) or None, max(0, dj): shape[1] + min(0, dj) or None]
+            a, b = a.ravel(), b.ravel()
+            length = self.cell_m * math.hypot(di, dj)
+            rows += [a, b]
+            cols += [b, a]
+            w += [0.5 * length * (cost[a] + cost[b])] * 2
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(gx.size, gx.size)).tocsr()
+        src = [int(round((g[0] - self.x0) / self.cell_m)) * shape[1] + int(round((g[1] - self.y0) / self.cell_m))
+               for g in goals]
+        dist = dijkstra(graph, indices=src).reshape(len(goals), *shape)
+        # Exact Euclidean distance from the goal's cell centre to the goal itself is negligible (< cell).
+        self.dist = dist
+        ang = np.arange(32) * (2 * math.pi / 32)
+        self._ring = np.column_stack([np.cos(ang), np.sin(ang)])
+        self.goals = np.asarray(goals, dtype=float)
+        self.shape = shape
+
+    def _interp(self, field: np.ndarray, pos: np.ndarray, gi: np.ndarray) -> np.ndarray:
+        fx = np.clip((pos[:, 0] - self.x0) / self.cell_m, 0, self.shape[0] - 1.001)
+        fy = np.clip((pos[:, 1] - self.y0) / self.cell_m, 0, self.shape[1] - 1.001)
+        i, j = fx.astype(int), fy.astype(int)
+        tx, ty = fx - i, fy - j
+        return ((1 - tx) * (1 - ty) * field[gi, i, j] + tx * (1 - ty) * field[gi, i + 1, j]
+                + (1 - tx) * ty * field[gi, i, j + 1] + tx * ty * field[gi, i + 1, j + 1])
+
+    def query(self, pos: np.ndarray, gi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) path distance to goal gi and (n, 2) unit guide direction at pos (arena frame).
+        The direction is the best of 32 headings, by the field 1 m ahead: a gradient is ill-defined
+        in the one-cell valleys that narrow gaps leave."""
+        to_goal = self.goals[gi] - pos
+        euclid = np.linalg.norm(to_goal, axis=1)
+        n = pos.shape[0]
+        probe = pos[:, None] + self._ring[None] * 1.0  # (n, 32, 2)
+        ahead = self._interp(self.dist, probe.reshape(-1, 2), np.repeat(gi, self._ring.shape[0])).reshape(n, -1)
+        unit = self._ring[np.argmin(ahead, axis=1)].copy()
+        near = euclid < 1.5
+        unit[near] = to_goal[near] / np.maximum(euclid[near], 1e-9)[:, None]
+        dist = np.where(near, euclid, np.maximum(self._interp(self.dist, pos, gi), euclid))
+        return dist, unit
+
+    def reference(self, pos: np.ndarray, vel: np.ndarray, gi: np.ndarray, steps: int, dt: float,
+                  uav: dict) -> np.ndarray:
+        """(n, steps+1, 2) carrot along the guide from pos: speed ramping from the UAV's speed
+        along the guide at 0.7 a_max up to v_max, braking to stop on the goal."""
+        n = pos.shape[0]
+        out = np.empty((n, steps + 1, 2))
+        out[:, 0] = pos
+        dist, unit = self.query(pos, gi)
+        speed = np.maximum(np.einsum("nd,nd->n", vel, unit), 0.0)
+        acc, v_max = 0.7 * uav["a_max_mps2"], uav["v_max_mps"]
+        p, left = pos.copy(), dist.copy()
+        for k in range(steps):
+            nxt = np.minimum(np.minimum(speed + acc * dt, v_max), np.sqrt(2.0 * acc * np.maximum(left, 0.0)))
+            seg = np.minimum(0.5 * (speed + nxt) * dt, left)
+            _, u = self.query(p, gi)
+            p = p + u * seg[:, None]
+            done = np.linalg.norm(self.goals[gi] - p, axis=1) < 0.05
+            p[done] = self.goals[gi][done]
+            left, speed = left - seg, nxt
+            out[:, k + 1] = p
+        return out
+
+
+def nominal_velocity(pos: np.ndarray, goal: np.ndarray, uav: dict, guide: GuideField | None = None,
+                     gi: np.ndarray | None = None) -> np.ndarray:
+    """The shared goal-seeking law: speed min(V_MAX, sqrt(2 0.8 a d), d / 1 s) along the guide
+    direction (straight at the goal without a guide), d the path distance."""
+    if guide is None or gi is None:
+        d_vec = goal - pos
+        d = np.linalg.norm(d_vec, axis=1, keepdims=True)
+        unit = d_vec / np.maximum(d, 1e-9)
+    else:
+        dd, unit = guide.query(pos, gi)
+        d = dd[:, None]
     speed = np.minimum(np.minimum(uav["v_max_mps"], np.sqrt(2 * 0.8 * uav["a_max_mps2"] * d)), d / 1.0)
-    return d_vec / np.maximum(d, 1e-9) * speed
+    return unit * speed
 
 
 def accel_towards(v_des: np.ndarray, vel: np.ndarray, uav: dict) -> np.ndarray:
@@ -340,7 +443,7 @@ class NoneMethod:
         self.uav = uav
 
     def command(self, w: World) -> Command:
-        u = accel_towards(nominal_velocity(w.pos, w.goal, self.uav), w.vel, self.uav)
+        u = accel_towards(nominal_velocity(w.pos, w.goal, self.uav, w.guide, w.uav_index), w.vel, self.uav)
         return Command("acc", w.pos, w.vel, u)
 
 
@@ -349,7 +452,7 @@ class ApfMethod(NoneMethod):
 
     def command(self, w: World) -> Command:
         r = self.uav["radius_m"]
-        v = nominal_velocity(w.pos, w.goal, self.uav)
+        v = nominal_velocity(w.pos, w.goal, self.uav, w.guide, w.uav_index)
         rep = np.zeros_like(v)
         centres = [np.broadcast_to(w.static[None, :, :2], (w.pos.shape[0],) + w.static[:, :2].shape),
                    w.moving_pos[w.round_of]]
@@ -402,7 +505,7 @@ class CbfQpMethod(NoneMethod):
         act = np.flatnonzero(w.active)
         if act.size:
             off = np.column_stack([w.round_of * ROUND_SPACING_M, np.zeros_like(w.round_of)]).astype(float)
-            u_nom = accel_towards(nominal_velocity(w.pos, w.goal, self.uav), w.vel, self.uav)
+            u_nom = accel_towards(nominal_velocity(w.pos, w.goal, self.uav, w.guide, w.uav_index), w.vel, self.uav)
             res = self.filter.solve((w.pos + off)[act], w.vel[act], u_nom[act], self.uav["radius_m"],
                                     _offset_obstacles(w, self.rounds, CTRL_MARGIN_M))
             u[act] = res.u_mps2
@@ -426,14 +529,17 @@ class MpcMethod(NoneMethod):
     def command(self, w: World) -> Command:
         off = np.column_stack([w.round_of * ROUND_SPACING_M, np.zeros_like(w.round_of)]).astype(float)
         obs = _offset_obstacles(w, self.rounds, CTRL_MARGIN_M)
-        out = self.ctl.step(w.pos + off, w.vel, w.goal + off, self.uav["radius_m"], obs, active=w.active)
+        ref = None
+        if w.guide is not None and w.uav_index is not None:
+            ref = w.guide.reference(w.pos, w.vel, w.uav_index, self.config.horizon, DT_S, self.uav) + off[:, None]
+        out = self.ctl.step(w.pos + off, w.vel, w.goal + off, self.uav["radius_m"], obs, ref_pos_m=ref,
+                            active=w.active)
         return Command("acc", out.ref_pos_m - off, out.ref_vel_mps, out.u_mps2)
 
 
 def mpc_config(uav: dict) -> MpcConfig:
     return MpcConfig(dt_s=DT_S, horizon=10, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
-                     pair_margin_m=CTRL_MARGIN_M, sqp_iterations=2, max_traffic=4, a_du=0.2, cbf_slack_weight=1e5,
-                     osqp_settings={"eps_abs": 1e-3, "eps_rel": 1e-3, "max_iter": 4000})
+                     pair_margin_m=CTRL_MARGIN_M)
 
 
 class OrcaMethod(NoneMethod):
@@ -466,7 +572,7 @@ class OrcaMethod(NoneMethod):
         self.solves = 0
 
     def command(self, w: World) -> Command:
-        v_pref = nominal_velocity(w.pos, w.goal, self.uav)
+        v_pref = nominal_velocity(w.pos, w.goal, self.uav, w.guide, w.uav_index)
         v_pref += self.rng.uniform(-1e-3, 1e-3, v_pref.shape)
         v_new = np.zeros_like(w.pos)
         for r, sim in enumerate(self.sims):
@@ -517,6 +623,8 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
     mov0 = np.stack(movs) if scene.moving.shape[0] else np.zeros((rounds, 0, 5))
     goal_xy = np.tile(scene.goals, (rounds, 1))
     round_of = np.repeat(np.arange(rounds), N_UAV)
+    uav_index = np.tile(np.arange(N_UAV), rounds)
+    guide = GuideField(scene.static, scene.goals, arena, r_uav)
     ctrls = [make_method(m, uav, rounds, scene) for m in methods]
     alt = -arena.get("altitude_m", ARENA["altitude_m"])
     total = n_m * per
@@ -554,7 +662,8 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
             if not act.any():
                 continue
             w = World(np.nan_to_num(pos3[sl, :2], nan=0.0) + np.where(act, 0.0, 1e6 * (1 + np.arange(per)))[:, None],
-                      vel3[sl, :2], goal_xy, act, round_of, static, mp_pos, mp_vel, scene.moving[:, 4])
+                      vel3[sl, :2], goal_xy, act, round_of, static, mp_pos, mp_vel, scene.moving[:, 4], guide,
+                      uav_index)
             t0 = time.perf_counter()
             cmd = ctrl.command(w)
             ctrl_s[m] += time.perf_counter() - t0

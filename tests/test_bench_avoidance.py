@@ -50,18 +50,20 @@ def test_small_campaign_all_methods_and_scenario_round_trip(tmp_path: Path, caps
             assert again["methods"][name][key] == rep["methods"][name][key]
 
 
-def _one_scene(static: list[dict], time_limit: float = 12.0) -> dict:
+def _one_scene(static: list[dict], time_limit: float = 12.0, moving: list[dict] | None = None) -> dict:
     return {"arena": {"x_min": -30, "x_max": 30, "y_min": -20, "y_max": 20, "altitude_m": 10},
             "uav": {"radius_m": 0.4, "v_max_mps": 5.0, "a_max_mps2": 3.0}, "dt_s": 0.2, "time_limit_s": time_limit,
-            "scenes": [{"static": static, "moving": [], "starts": [[-20.0, -8.0], [-20.0, 0.0], [-20.0, 8.0],
+            "scenes": [{"static": static, "moving": moving or [], "starts": [[-20.0, -8.0], [-20.0, 0.0], [-20.0, 8.0],
                                                                   [-20.0, 16.0], [-20.0, -16.0]],
                         "goals": [[20.0, -8.0], [20.0, 0.0], [20.0, 8.0], [20.0, 16.0], [20.0, -16.0]],
                         "rounds": {"count": 2, "seed": 1}}]}
 
 
-def test_straight_line_into_a_cylinder_is_a_crash_and_open_sky_a_success(tmp_path: Path, capsys) -> None:
+def test_head_on_moving_obstacle_is_a_crash_and_open_sky_a_success(tmp_path: Path, capsys) -> None:
+    # `none` follows the static map's guide, so a cylinder is flown around; a moving obstacle is not.
     blocked = tmp_path / "blocked.json"
-    blocked.write_text(json.dumps(_one_scene([{"x": 0.0, "y": 0.0, "r": 2.0}])))
+    blocked.write_text(json.dumps(_one_scene([{"x": 0.0, "y": 0.0, "r": 2.0}],
+                                             moving=[{"x": -12.0, "y": 8.0, "vx": -2.0, "vy": 0.0, "r": 2.0}])))
     code, rep, _ = _run(capsys, "--scenario-file", str(blocked), "--methods", "none", "--workers", "1", "--json")
     assert code == 0 and rep is not None
     assert rep["methods"]["none"]["ccr"] == 1.0 and rep["methods"]["none"]["min_separation_m"] < 0.0

@@ -30,14 +30,28 @@ def _fly(cfg: MpcConfig, pos: np.ndarray, goal: np.ndarray, obs: Obstacles, step
 
 
 def test_osqp_matches_scipy_on_the_mpc_qp() -> None:
-    cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=2)
+    cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=1, slots=3,
+                    osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 200000, "polishing": True})
     mpc = DcbfMpc(cfg)
+    mpc._keep_problem = True
     traffic = Traffic(np.array([[[6.0, -2.0 + 0.8 * k] for k in range(6)]]), np.array([0.4]), np.array([-1]))
     res = mpc.solve(np.array([[3.0, 0.0]]), np.array([[2.0, 0.0]]), np.array([[20.0, 0.0]]), 0.4,
                     obstacles=OBSTACLE, traffic=traffic)
-    assert res.success and res.sqp_iterations == 2
-    # Theta (m^2) sits in a flat direction of the cost, hence the relative tolerance.
+    assert res.success and res.sqp_iterations == 1
     check_against_scipy(mpc.qp, atol=1e-3, rtol=1e-4)
+
+
+def test_fixed_sparsity_one_setup_per_batch_bucket_and_norm_limits() -> None:
+    mpc = DcbfMpc(CFG)
+    rng = np.random.default_rng(4)
+    for n in (1, 3, 3, 4, 1, 3):  # buckets 1, 3, 4
+        pos = rng.uniform(-5, 5, (n, 2))
+        res = mpc.solve(pos, rng.uniform(-2, 2, (n, 2)), pos + [25.0, 3.0], 0.4, obstacles=OBSTACLE)
+        assert res.success
+        # |u| <= a_max and |v| <= v_max as norms (the inscribed polygon), not per axis.
+        assert np.linalg.norm(res.u_mps2, axis=2).max() <= 3.0 + 1e-6
+        assert np.linalg.norm(res.vel_mps[:, 1:], axis=2).max() <= 4.0 + 1e-2
+    assert mpc.setup_count == 3
 
 
 def test_reaches_goal_around_static_obstacle_without_entering_the_margin() -> None:
@@ -45,7 +59,7 @@ def test_reaches_goal_around_static_obstacle_without_entering_the_margin() -> No
     assert hs.min() >= 0.0  # eq 34's h (distance - radius - margins) never negative
     assert hs.min() < 0.5  # and it did have to go around
     assert np.linalg.norm(pos[0] - [20.0, 0.0]) < 0.1 and np.linalg.norm(vel) < 0.1
-    assert mpc.qp.setup_count <= 3  # SQP iterations and later ticks reuse the sparsity pattern
+    assert mpc.setup_count == 1  # SQP iterations and later ticks reuse the one fixed pattern
 
 
 def test_3d_capped_cylinder_and_moving_obstacle() -> None:
@@ -59,26 +73,29 @@ def test_3d_capped_cylinder_and_moving_obstacle() -> None:
 
 
 def test_cluster_block_problem_equals_separate_problems() -> None:
+    cfg = MpcConfig(dt_s=0.2, horizon=12, a_max_mps2=3.0, v_max_mps=4.0,
+                    osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100000})
     pos = np.array([[0.0, 0.0], [0.0, 5.0], [3.0, -6.0]])
     vel = np.array([[1.0, 0.0], [0.5, -0.5], [0.0, 1.0]])
     goal = np.array([[20.0, 0.0], [20.0, 6.0], [18.0, -4.0]])
-    plans = pos[:, None] + np.arange(CFG.horizon + 1)[None, :, None] * CFG.dt_s * vel[:, None]
-    block = DcbfMpc(CFG).solve(pos, vel, goal, 0.4, obstacles=OBSTACLE, traffic=Traffic(plans, 0.4, np.arange(3)))
+    plans = pos[:, None] + np.arange(cfg.horizon + 1)[None, :, None] * cfg.dt_s * vel[:, None]
+    block = DcbfMpc(cfg).solve(pos, vel, goal, 0.4, obstacles=OBSTACLE, traffic=Traffic(plans, 0.4, np.arange(3)))
     assert block.success
     for i in range(3):
         own = np.where(np.arange(3) == i, 0, -1)
-        single = DcbfMpc(CFG).solve(pos[i:i + 1], vel[i:i + 1], goal[i:i + 1], 0.4, obstacles=OBSTACLE,
+        single = DcbfMpc(cfg).solve(pos[i:i + 1], vel[i:i + 1], goal[i:i + 1], 0.4, obstacles=OBSTACLE,
                                     traffic=Traffic(plans, 0.4, own))
         assert np.allclose(single.u_mps2[0], block.u_mps2[i], atol=2e-3)
 
 
-def test_infeasible_start_brakes_without_raising() -> None:
+def test_unavoidable_obstacle_gives_least_violating_plan_without_raising() -> None:
     cfg = MpcConfig(dt_s=0.2, horizon=6, a_max_mps2=0.2, v_max_mps=8.0)
     wall = Obstacles(pos_m=np.array([[3.0, 0.0]]), radius_m=np.array([2.0]))
     res = DcbfMpc(cfg).solve(np.array([[0.0, 0.0]]), np.array([[8.0, 0.0]]), np.array([[20.0, 0.0]]), 0.4,
                              obstacles=wall)
-    assert not res.success and res.fallback.all() and "brake_fallback" in res.status
-    assert res.u_mps2[0, 0] == pytest.approx([-0.2, 0.0])
+    # Slack keeps the QP feasible: a plan that brakes as hard as it can, reported as violating.
+    assert res.success and res.min_h_m[0] < 0.0 and res.slack_max_m[0] > 0.0
+    assert res.u_mps2[0, 0, 0] == pytest.approx(-0.2, abs=1e-2)
     with pytest.raises(ControlError):
         DcbfMpc(cfg).solve(np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((1, 4)), 0.4)
 

@@ -1,23 +1,41 @@
 """Event-triggered DCBF-MPC (paper eq 35-38) with the CLF conflict-resolution factor Theta.
 
-Per UAV: double integrator x = [p, v], u = a, horizon H steps of dt. Cost (eq 35-36)
-    sum_{k=1}^{H-1} a_x ||p_k - p_plan,k||^2 + a_T ||p_H - p_plan,H||^2 + a_Tv ||v_H||^2     (p(x_N))
-  + sum_k a_u ||u_k||^2 + a_ut ||u_0 - u~||^2 + a_du sum_{k>=1} ||(u_k - u_{k-1})/dt||^2
-  + c_Theta sum Theta_k^2 + c_omega sum (omega - 1)^2
-subject to the dynamics, |u| <= a_max, |v_k| <= v_max (per axis, k >= 1) and, for k = 0..H-1,
-    D-CBF   h(x_{k+1}) >= omega_k (1 - gamma) h_ref,k,   0 <= omega_k <= 1          (eq 33/35)
-    CLF     V(x_{k+1}) <= (1 - alpha) V(x_k) + Theta_k,  Theta_k >= 0, V = ||p - p_goal||^2
-Both are linearised around the previous SQP iterate ("linearise and iterate", a few OSQP
-solves). Obstacles move with constant velocity/growth over the horizon; other UAVs are moving
-obstacles that follow their published plans (the paper's non-cooperative scheme).
+Per UAV: double integrator x = [p, v], u = a, horizon H steps of dt, positions relative to the
+UAV's own start (metres of motion, so OSQP's tolerances mean the same far from the origin).
 
-States stay decision variables (not condensed): every D-CBF/CLF row then touches one or two
-states only, the KKT matrix stays banded and sparse, and a cluster is simply the block-diagonal
-stack of its UAVs' problems - one OSQP call instead of N.
+    min  sum_k w_p ||p_k - r_k||^2 (w_T at k = H) + w_v ||v_k - r'_k||^2 + w_u ||u_k||^2
+         + w_du ||u_k - u_{k-1}||^2 + w_ut ||u_0 - u~||^2 + c_Theta Theta_k^2
+         + c_omega sum (omega_kj - 1)^2 + rho_1 s_k + rho_2 s_k^2
+    s.t. dynamics; |u_k| <= a_max and |v_k| <= v_max as norms (inscribed polygons, see below);
+         D-CBF  h_j(x_{k+1}) + s_k >= omega_kj (1 - gamma) h_ref,kj,  0 <= omega_kj <= 1   (eq 33/35)
+         CLF    V(x_{k+1}) <= (1 - alpha) V(x_k) + Theta_k,  Theta_k >= 0,  s_k >= 0
 
-h_ref,k = max(h(xbar_k), min(0, h(x_0)) (1 - gamma)^k): with a safe current state h_ref >= 0, so
-every accepted plan has h >= 0 at every step for the TRUE h (the linearised signed distance is
-an inner approximation); from an unsafe state it must recover at least geometrically.
+Why this shape (measured, see bench/bench_avoidance.py):
+  * The drive to the goal is a tracking cost to a reference r_k in metres: a carrot that leaves
+    the UAV's position towards the goal at cruise speed (or a caller-given path). The paper's CLF
+    V = ||p - p_goal||^2 is kept as the relaxed constraint with its Theta, but normalised by its
+    value at the start, V0: in m^2 it reached ~2,500 far from the goal and dominated the cost
+    (OSQP needed thousands of iterations and traded slack against it).
+  * FIXED sparsity: every UAV has exactly K D-CBF slots per step (the K objects - obstacles or
+    other UAVs' published plans - with the smallest h along the initial guess); unused slots keep
+    their entries with value 0 and lower bound -inf. Every UAV's problem then has the same
+    pattern, so one OSQP solver per batch size is set up once and afterwards only update()d and
+    warm-started; a batch is padded to a size bucket (1, 2, 3, 4, 6, 8, 12, ...).
+  * Norm limits: |u| <= a_max and |v| <= v_max are inscribed regular polygons (8 sides by default,
+    its vertices on the circle), rotated so a vertex points along the UAV's way to the goal: the
+    plan never exceeds the norm limit (the same limit every benchmark method gets) and still
+    reaches full speed on its way. In 3-D the vertical axis keeps a box.
+  * One shared slack s_k per UAV and step keeps every QP feasible; its weights make it an exact
+    penalty (s = 0 whenever the rows can be met), so plans only enter the margin when nothing
+    else is possible, and the result reports how far (min_h_m).
+The signed distance to a disc / capped cylinder / other UAV is convex, so the linearised rows are
+inner approximations: the TRUE h of the returned plan is at least the linear one. A second SQP
+iteration (re-linearised at the first plan) runs only for UAVs whose plan moved more than
+sqp_tol_m from the guess (where the linearisation was loose).
+
+h_ref,kj = max(h_j(xbar_k), min(0, h_j(x_0)) (1 - gamma)^k): with a safe current state h_ref >= 0,
+so an accepted plan without slack has h >= 0 at every step; from an unsafe state it must recover
+at least geometrically.
 """
 
 from __future__ import annotations
@@ -28,39 +46,52 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .barrier import FloatArray, IntArray, Obstacles, obstacle_distance
 from .errors import ControlError
-from .safety import BoolArray, PersistentQP
+from .safety import BoolArray
+
+_MPC_OSQP: dict[str, Any] = {
+    "verbose": False,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
+    "polishing": False,
+    "max_iter": 1000,
+    "warm_starting": True,
+    "adaptive_rho": True,
+    "check_termination": 5,
+}
+_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512)
 
 
 @dataclass(frozen=True)
 class MpcConfig:
     dt_s: float = 0.2
-    horizon: int = 12
-    a_max_mps2: float | FloatArray = 3.0  # per axis, scalar or (d,)
+    horizon: int = 10
+    a_max_mps2: float | FloatArray = 3.0  # horizontal norm limit; (d,) in 3-D: [.., .., vertical]
     v_max_mps: float | FloatArray = 5.0
+    cruise_speed_mps: float | None = None  # carrot speed; None: the horizontal v_max
     gamma: float = 0.3  # D-CBF decay (eq 33), 0 < gamma <= 1
-    alpha: float = 0.2  # CLF decay, 0 < alpha <= 1
-    a_x: float = 1.0
-    a_u: float = 0.05
-    a_u_tilde: float = 0.5
-    a_du: float = 0.01
-    a_terminal: float = 5.0
-    a_terminal_vel: float = 1.0
-    c_theta: float = 1e-2
+    alpha: float = 0.05  # CLF decay per step, 0 < alpha <= 1
+    w_track: float = 1.0  # per m^2 of distance to the reference
+    w_terminal: float = 4.0
+    w_vel: float = 0.1  # per (m/s)^2 of difference to the reference velocity
+    w_u: float = 0.02
+    w_du: float = 0.05  # per (m/s^2)^2 of input change between steps
+    w_u_tilde: float = 0.2  # first input against the one being applied (eq 35's u~)
+    c_theta: float = 1.0
     c_omega: float = 10.0
+    slack_linear: float = 1e3  # per metre of h
+    slack_quadratic: float = 1e2
     pair_margin_m: float = 0.2  # UAV-UAV clearance beyond both radii
-    backoff_m: float = 5e-3  # D-CBF rows tightened by this so solver tolerance cannot eat the margin
-    sqp_iterations: int = 4
-    sqp_tol_m: float = 1e-3
-    max_traffic: int | None = 8  # nearest other UAVs considered per UAV
-    # None: D-CBF rows are hard (an infeasible QP brakes). A weight: one slack s_k >= 0 per UAV and
-    # step, shared by its D-CBF rows, costing weight * (s + s^2) (metres of h): a UAV pushed inside
-    # its margin (tracking error, a surprise) still gets the least-violating plan instead of braking.
-    cbf_slack_weight: float | None = None
+    backoff_m: float = 0.02  # D-CBF rows tightened by this so solver tolerance cannot eat the margin
+    slots: int = 8  # K: D-CBF rows per UAV per step
+    polygon_sides: int = 8
+    sqp_iterations: int = 2
+    sqp_tol_m: float = 0.3
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -68,21 +99,28 @@ class MpcConfig:
             raise ControlError("need dt_s > 0 and horizon >= 1")
         if not 0 < self.gamma <= 1 or not 0 < self.alpha <= 1:
             raise ControlError("need 0 < gamma <= 1 and 0 < alpha <= 1")
-        weights = (self.a_x, self.a_u, self.a_u_tilde, self.a_du, self.a_terminal, self.a_terminal_vel,
-                   self.c_theta, self.c_omega, self.pair_margin_m, self.backoff_m, self.sqp_tol_m)
-        if min(weights) < 0 or self.c_theta <= 0 or self.c_omega <= 0 or self.a_u + self.a_du <= 0:
-            raise ControlError("weights and margins must be >= 0; c_theta, c_omega and a_u + a_du > 0")
-        if self.sqp_iterations < 1 or (self.max_traffic is not None and self.max_traffic < 0):
-            raise ControlError("sqp_iterations >= 1 and max_traffic >= 0 required")
+        weights = (self.w_track, self.w_terminal, self.w_vel, self.w_u, self.w_du, self.w_u_tilde,
+                   self.pair_margin_m, self.backoff_m, self.sqp_tol_m)
+        if min(weights) < 0 or self.c_theta <= 0 or self.c_omega <= 0 or self.w_u + self.w_du <= 0:
+            raise ControlError("weights and margins must be >= 0; c_theta, c_omega and w_u + w_du > 0")
+        if self.slack_linear <= 0 or self.slack_quadratic <= 0:
+            raise ControlError("slack weights must be > 0")
+        if self.sqp_iterations < 1 or self.slots < 1 or self.polygon_sides < 4:
+            raise ControlError("need sqp_iterations >= 1, slots >= 1 and polygon_sides >= 4")
+        if self.cruise_speed_mps is not None and not self.cruise_speed_mps > 0:
+            raise ControlError("cruise_speed_mps must be > 0")
 
     def limits(self, d: int) -> tuple[FloatArray, FloatArray]:
+        """(d,) acceleration and speed limits: entries 0-1 are the horizontal norm limit (their
+        minimum), entry 2 the vertical box."""
         try:
-            a = np.broadcast_to(np.asarray(self.a_max_mps2, dtype=float), (d,))
-            v = np.broadcast_to(np.asarray(self.v_max_mps, dtype=float), (d,))
+            a = np.broadcast_to(np.asarray(self.a_max_mps2, dtype=float), (d,)).copy()
+            v = np.broadcast_to(np.asarray(self.v_max_mps, dtype=float), (d,)).copy()
         except ValueError:
             raise ControlError(f"a_max_mps2 and v_max_mps must be scalars or ({d},)") from None
         if np.any(a <= 0) or np.any(v <= 0) or not (np.all(np.isfinite(a)) and np.all(np.isfinite(v))):
             raise ControlError("a_max_mps2 and v_max_mps must be finite and > 0")
+        a[:2], v[:2] = a[:2].min(), v[:2].min()
         return a, v
 
 
@@ -115,16 +153,18 @@ class Traffic:
 class MpcResult:
     success: bool  # every UAV got an optimised plan
     status: str
-    iterations: int  # OSQP iterations, summed over the SQP iterations
+    iterations: int  # OSQP iterations, summed over the QPs solved
     solve_time_s: float  # OSQP run_time, summed
-    sqp_iterations: int
+    sqp_iterations: int  # QP solves (a second one only for UAVs whose plan moved far)
     fallback: BoolArray  # (n,) UAVs given a braking plan instead
     pos_m: FloatArray  # (n, H+1, d) planned positions (exact rollout of u)
     vel_mps: FloatArray  # (n, H+1, d)
     u_mps2: FloatArray  # (n, H, d)
-    theta: FloatArray  # (n, H) CLF relaxation used
+    theta: FloatArray  # (n, H) CLF relaxation used (normalised V)
     omega_min: FloatArray  # (n,) smallest D-CBF rounding factor (1 = unrelaxed), 1 without rows
-    min_h_m: FloatArray  # (n,) smallest TRUE h along the plan (k = 1..H), inf without rows
+    min_h_m: FloatArray  # (n,) smallest TRUE h along the plan (k = 1..H) over its slots, inf without
+    slack_max_m: FloatArray  # (n,) largest D-CBF slack used (0: no row relaxed)
+    dual: FloatArray | None = None  # (n, m) OSQP duals of each UAV's block (a warm start for later)
 
 
 def rollout(pos_m: FloatArray, vel_mps: FloatArray, u_mps2: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -139,13 +179,21 @@ def rollout(pos_m: FloatArray, vel_mps: FloatArray, u_mps2: FloatArray, dt_s: fl
 
 
 def brake_plan(vel_mps: FloatArray, a_max_mps2: FloatArray, horizon: int, dt_s: float) -> FloatArray:
-    """(n, H, d) inputs that bring each UAV to rest as fast as the per-axis limit allows."""
+    """(n, H, d) inputs that bring each UAV to rest as fast as the limits allow (horizontal norm)."""
     u = np.empty((vel_mps.shape[0], horizon, vel_mps.shape[1]))
     v = vel_mps.copy()
+    a_max = np.asarray(a_max_mps2, dtype=float)
     for k in range(horizon):
-        u[:, k] = np.clip(-v / dt_s, -a_max_mps2, a_max_mps2)
+        want = -v / dt_s
+        u[:, k] = np.clip(want, -a_max, a_max)
+        u[:, k, :2] = _clip_norm(want[:, :2], float(a_max[0]))
         v = v + dt_s * u[:, k]
     return u
+
+
+def _clip_norm(vec: FloatArray, limit: float) -> FloatArray:
+    norm = np.linalg.norm(vec, axis=-1, keepdims=True)
+    return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
 
 
 def _ball_pairs(points: FloatArray, radius: FloatArray, targets: FloatArray) -> tuple[IntArray, IntArray]:
@@ -160,36 +208,169 @@ def _ball_pairs(points: FloatArray, radius: FloatArray, targets: FloatArray) -> 
     return i, j
 
 
-@dataclass(frozen=True)
-class _Pairs:
-    owner: IntArray  # UAV of the problem
-    local: IntArray  # index among its owner's pairs (row/omega layout)
-    obs: IntArray  # obstacle index or -1
-    trf: IntArray  # traffic index or -1
-    per_uav: IntArray  # (n,) pair count
+def _bucket(n: int) -> int:
+    for b in _BUCKETS:
+        if b >= n:
+            return b
+    return int(-(-n // _BUCKETS[-1]) * _BUCKETS[-1])
+
+
+class _Layout:
+    """Index bookkeeping of ONE UAV's QP (every UAV's is identical) and its sparsity pattern."""
+
+    def __init__(self, hor: int, d: int, slots: int, sides: int) -> None:
+        self.hor, self.d, self.slots, self.sides = hor, d, slots, sides
+        ks = np.arange(hor)
+        self.pcol = ks[:, None] * d + np.arange(d)  # (H, d): p_{k+1}
+        self.vcol = hor * d + self.pcol  # v_{k+1}
+        self.ucol = 2 * hor * d + self.pcol  # u_k
+        self.scol = 3 * hor * d + ks  # s_k
+        self.tcol = self.scol + hor  # Theta_k
+        self.wcol = 3 * hor * d + 2 * hor + ks[:, None] * slots + np.arange(slots)  # (H, K) omega
+        self.nv = 3 * hor * d + 2 * hor + hor * slots
+        n_box = d - 2  # vertical axis (3-D) keeps box rows
+        r = 0
+        self.r_dp = r + self.pcol.copy()
+        r += hor * d
+        self.r_dv = r + self.pcol.copy()
+        r += hor * d
+        self.r_au = r + ks[:, None] * (sides + n_box) + np.arange(sides + n_box)  # (H, sides + box)
+        r += hor * (sides + n_box)
+        self.r_av = r + ks[:, None] * (sides + n_box) + np.arange(sides + n_box)
+        r += hor * (sides + n_box)
+        self.r_cbf = r + ks[:, None] * slots + np.arange(slots)  # (H, K)
+        r += hor * slots
+        self.r_clf = r + ks
+        r += hor
+        self.r_bs, self.r_bt = r + ks, r + hor + ks
+        r += 2 * hor
+        self.r_bw = r + ks[:, None] * slots + np.arange(slots)
+        r += hor * slots
+        self.m = r
+        # The triplets in a fixed order; values() below fills them in the same order.
+        rows, cols = [], []
+
+        def add(rr: Any, cc: Any) -> None:
+            rr, cc = np.broadcast_arrays(np.asarray(rr), np.asarray(cc))
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+
+        add(self.r_dp, self.pcol)  # p_{k+1}
+        add(self.r_dp[1:], self.pcol[:-1])  # -p_k
+        add(self.r_dp[1:], self.vcol[:-1])  # -dt v_k
+        add(self.r_dp, self.ucol)  # -dt^2/2 u_k
+        add(self.r_dv, self.vcol)
+        add(self.r_dv[1:], self.vcol[:-1])
+        add(self.r_dv, self.ucol)
+        for r_poly, col in ((self.r_au, self.ucol), (self.r_av, self.vcol)):
+            for ax in range(2):
+                add(r_poly[:, :sides], col[:, ax:ax + 1])
+            if n_box:
+                add(r_poly[:, sides], col[:, 2])
+        add(self.r_cbf[:, :, None], self.pcol[:, None, :])  # g^T p_{k+1}
+        add(self.r_cbf, self.scol[:, None])  # + s_k
+        add(self.r_cbf, self.wcol)  # - omega (1 - gamma) h_ref
+        add(self.r_clf[:, None], self.pcol)  # a_{k+1}^T p_{k+1}
+        add(self.r_clf[1:, None], self.pcol[:-1])  # -(1 - alpha) a_k^T p_k
+        add(self.r_clf, self.tcol)  # - Theta_k
+        add(self.r_bs, self.scol)
+        add(self.r_bt, self.tcol)
+        add(self.r_bw, self.wcol)
+        self.rows = np.concatenate(rows).astype(np.int64)
+        self.cols = np.concatenate(cols).astype(np.int64)
+        self.order = np.lexsort((self.rows, self.cols))  # triplet order -> CSC data order
+        if np.unique(self.rows * self.nv + self.cols).size != self.rows.size:
+            raise AssertionError("duplicate entries in the MPC pattern")
+        self.a_one = sp.csc_matrix((np.ones(self.rows.size), (self.rows, self.cols)), shape=(self.m, self.nv))
+        self.a_one.sort_indices()
+
+    def block_a(self, count: int) -> sp.csc_matrix:
+        """Block-diagonal pattern of `count` UAVs (values 1), CSC data in block-major order."""
+        return sp.block_diag([self.a_one] * count, format="csc")
 
 
 class DcbfMpc:
-    """DCBF-MPC for n UAVs solved as one block-diagonal OSQP problem (n = 1 for a single UAV)."""
+    """DCBF-MPC for n UAVs solved as one block-diagonal OSQP problem (n = 1 for a single UAV).
+
+    Solvers are kept per batch-size bucket; the pattern of a bucket never changes, so after its
+    first setup every solve is update() + warm start + solve()."""
 
     def __init__(self, config: MpcConfig) -> None:
         self.config = config
-        settings = dict(config.osqp_settings)
-        self._qp = PersistentQP(settings)
-        self._scratch = PersistentQP(settings)  # single-UAV retries after a cluster failure
+        self._settings = {**_MPC_OSQP, **dict(config.osqp_settings)}
+        self._layouts: dict[int, _Layout] = {}
+        self._solvers: dict[tuple[int, int], osqp.OSQP] = {}
+        self._p_cache: dict[tuple[int, int], sp.csc_matrix] = {}
+        self._a_blocks: dict[tuple[int, int], sp.csc_matrix] = {}
+        self._last: tuple[sp.csc_matrix, sp.csc_matrix, FloatArray, FloatArray, FloatArray, FloatArray,
+                          FloatArray] | None = None
         self.solve_count = 0  # calls of solve()
-        self.qp_count = 0  # OSQP solves (SQP iterations)
+        self.qp_count = 0  # OSQP solves
+        self.setup_count = 0  # OSQP setups (one per batch bucket and dimension)
+        self.iterations: list[int] = []  # OSQP iterations of every QP (a diagnostic)
+        self.qp_times_s: list[tuple[int, float]] = []  # (UAVs in the QP, OSQP run time)
 
     @property
-    def qp(self) -> PersistentQP:
-        """The persistent OSQP wrapper of the cluster problem (problem() is the last SQP QP)."""
-        return self._qp
+    def qp(self) -> DcbfMpc:
+        """Duck-types PersistentQP for tests: problem() and last of the most recent QP."""
+        return self
+
+    @property
+    def last(self) -> Any:
+        if self._last is None:
+            raise ControlError("no problem has been solved yet")
+        _, _, _, _, _, x, y = self._last
+
+        class _Sol:
+            pass
+
+        sol = _Sol()
+        sol.x, sol.y = x, y  # type: ignore[attr-defined]
+        return sol
+
+    def problem(self) -> tuple[sp.csc_matrix, FloatArray, sp.csc_matrix, FloatArray, FloatArray]:
+        """(P upper triangle, q, A, l, u) of the last QP."""
+        if self._last is None:
+            raise ControlError("no problem has been solved yet")
+        p_mat, a_mat, q, lower, upper, _, _ = self._last
+        return p_mat, q, a_mat, lower, upper
+
+    def _layout(self, d: int) -> _Layout:
+        if d not in self._layouts:
+            cfg = self.config
+            self._layouts[d] = _Layout(cfg.horizon, d, cfg.slots, cfg.polygon_sides)
+        return self._layouts[d]
+
+    def _p_one(self, lay: _Layout) -> sp.csc_matrix:
+        cfg, hor = self.config, self.config.horizon
+        diag = np.zeros(lay.nv)
+        wpos = np.full(hor, cfg.w_track)
+        wpos[-1] = cfg.w_terminal
+        diag[lay.pcol] = 2.0 * wpos[:, None]
+        diag[lay.vcol] = 2.0 * cfg.w_vel
+        du_count = np.full(hor, 2.0)
+        du_count[-1] = 1.0
+        du_count[0] = 1.0 if hor > 1 else 0.0
+        diag[lay.ucol] = 2.0 * cfg.w_u + 2.0 * cfg.w_du * du_count[:, None]
+        diag[lay.ucol[0]] += 2.0 * cfg.w_u_tilde
+        diag[lay.scol] = 2.0 * cfg.slack_quadratic
+        diag[lay.tcol] = 2.0 * cfg.c_theta
+        diag[lay.wcol] = 2.0 * cfg.c_omega
+        mat = sp.diags(diag, format="coo")
+        if hor > 1:  # u_{k-1} u_k coupling of the rate term, upper triangle
+            r_, c_ = lay.ucol[:-1].ravel(), lay.ucol[1:].ravel()
+            mat = mat + sp.coo_matrix((np.full(r_.shape, -2.0 * cfg.w_du), (r_, c_)), shape=(lay.nv, lay.nv))
+        return sp.csc_matrix(mat)
 
     # -- public ------------------------------------------------------------------------------
     def solve(self, pos_m: FloatArray, vel_mps: FloatArray, goal_m: FloatArray, radius_m: float | FloatArray,
               *, obstacles: Obstacles | None = None, traffic: Traffic | None = None,
               u_prev_mps2: FloatArray | None = None, ref_pos_m: FloatArray | None = None,
-              guess_pos_m: FloatArray | None = None) -> MpcResult:
+              guess_pos_m: FloatArray | None = None, guess_u_mps2: FloatArray | None = None,
+              warm_dual: FloatArray | None = None) -> MpcResult:
+        """Plans for n UAVs. guess_pos_m (n, H+1, d): where to linearise (default: constant
+        velocity); guess_u_mps2 (n, H, d) and warm_dual (n, m): OSQP warm start (a previous plan
+        and its duals), optional. ref_pos_m (n, H+1, d): the reference (default: the carrot)."""
         cfg, hor = self.config, self.config.horizon
         pos = np.atleast_2d(np.asarray(pos_m, dtype=float))
         n, d = pos.shape
@@ -199,13 +380,13 @@ class DcbfMpc:
         goal = np.broadcast_to(np.asarray(goal_m, dtype=float), (n, d)).copy()
         rad = np.broadcast_to(np.asarray(radius_m, dtype=float), (n,)).copy()
         u_prev = np.zeros((n, d)) if u_prev_mps2 is None else np.asarray(u_prev_mps2, dtype=float).reshape(n, d)
-        ref = (np.repeat(goal[:, None], hor + 1, axis=1) if ref_pos_m is None
-               else np.broadcast_to(np.asarray(ref_pos_m, dtype=float), (n, hor + 1, d)).copy())
-        for name, arr in (("pos", pos), ("vel", vel), ("goal", goal), ("u_prev", u_prev), ("ref", ref)):
+        for name, arr in (("pos", pos), ("vel", vel), ("goal", goal), ("u_prev", u_prev)):
             if not np.all(np.isfinite(arr)):
                 raise ControlError(f"{name} must be finite")
         if np.any(rad < 0) or not np.all(np.isfinite(rad)):
             raise ControlError("radius_m must be finite and >= 0")
+        a_max, v_max = cfg.limits(d)
+        ref, ref_vel = self._reference(pos, vel, goal, a_max, v_max, ref_pos_m)
         obs = Obstacles.empty(d) if obstacles is None else obstacles
         trf = Traffic.empty(hor, d) if traffic is None else traffic
         if obs.dim != d or trf.pos_m.shape[2] != d or trf.pos_m.shape[1] < hor + 1:
@@ -217,273 +398,361 @@ class DcbfMpc:
             guess[:, 0] = pos
         self.solve_count += 1
         obs_at = [obs.predicted(k * cfg.dt_s) for k in range(hor + 1)]
-        args = (pos, vel, goal, rad, u_prev, ref, obs_at, trf)
-        res = self._sqp(*args, guess, self._qp)
-        if res.success or n == 1:
-            return res
-        # One infeasible UAV sinks the whole block: retry the two halves, recursively, so only the
-        # infeasible UAVs brake (a few solves when one UAV of a large batch is stuck, n when all are).
-        half = n // 2
-        parts = [self._retry(np.arange(half), *args, guess), self._retry(np.arange(half, n), *args, guess)]
-        fb = np.concatenate([p.fallback for p in parts])
-        return MpcResult(
-            success=not fb.any(), status=f"split retry after cluster failure ({res.status}); braking: "
-            f"{np.flatnonzero(fb).tolist()}", iterations=res.iterations + sum(p.iterations for p in parts),
-            solve_time_s=res.solve_time_s + sum(p.solve_time_s for p in parts),
-            sqp_iterations=res.sqp_iterations + sum(p.sqp_iterations for p in parts), fallback=fb,
-            **{f: np.concatenate([getattr(p, f) for p in parts]) for f in
-               ("pos_m", "vel_mps", "u_mps2", "theta", "omega_min", "min_h_m")})
+        slot_obs, slot_trf, active = self._select(pos, vel, rad, guess, obs_at, trf)
+        lay = self._layout(d)
+        # Warm start: the guess plan (inputs, their rollout), omega 1, no slack; duals if given.
+        u0 = np.zeros((n, hor, d)) if guess_u_mps2 is None else np.asarray(guess_u_mps2, dtype=float).reshape(
+            n, hor, d)
+        x0 = self._primal_guess(lay, pos, vel, u0)
+        y0 = np.zeros((n, lay.m)) if warm_dual is None or warm_dual.shape != (n, lay.m) else warm_dual
+        out_u = np.zeros((n, hor, d))
+        theta, om_min, slack = np.zeros((n, hor)), np.ones(n), np.zeros(n)
+        fallback = np.zeros(n, dtype=bool)
+        dual = np.zeros((n, lay.m))
+        todo = np.arange(n)
+        pbar = guess
+        total_it, total_t, used, statuses = 0, 0.0, 0, set()
+        for it in range(cfg.sqp_iterations):
+            if todo.size == 0:
+                break
+            h, g = self._geometry(pbar[todo], rad[todo], slot_obs[todo], slot_trf[todo], obs_at, trf, linearise=True)
+            ok, x, y, n_it, run_t, status = self._qp(lay, todo, pos, vel, goal, u_prev, ref, ref_vel, a_max,
+                                                    v_max, pbar, h, g, active[todo], x0[todo], y0[todo])
+            total_it, total_t, used = total_it + n_it, total_t + run_t, used + 1
+            statuses.add(status)
+            u = x[:, lay.ucol]
+            u[:, :, :2] = _clip_norm(u[:, :, :2], float(a_max[0]))
+            if d == 3:
+                u[:, :, 2] = np.clip(u[:, :, 2], -a_max[2], a_max[2])
+            p_new, _ = rollout(pos[todo], vel[todo], u, cfg.dt_s)
+            good = ok
+            out_u[todo[good]] = u[good]
+            theta[todo[good]] = np.maximum(x[good][:, lay.tcol], 0.0)
+            w = x[:, lay.wcol]
+            om_min[todo[good]] = np.clip(np.where(active[todo][:, None, :], w, 1.0).min(axis=(1, 2)), 0.0, 1.0)[good]
+            slack[todo[good]] = np.maximum(x[good][:, lay.scol], 0.0).max(axis=1)
+            dual[todo[good]] = y[good]
+            if it == 0:  # a failed re-linearised QP keeps the first plan
+                fallback[todo] = ~good
+            moved = np.abs(p_new - pbar[todo]).max(axis=(1, 2))
+            again = good & (moved > cfg.sqp_tol_m)
+            pbar = pbar.copy()
+            pbar[todo[good]] = p_new[good]
+            x0[todo[good]] = x[good]
+            y0[todo[good]] = y[good]
+            todo = todo[again]
+        if fallback.any():
+            out_u[fallback] = brake_plan(vel[fallback], a_max, hor, cfg.dt_s)
+        p_fin, v_fin = rollout(pos, vel, out_u, cfg.dt_s)
+        h_fin, _ = self._geometry(p_fin, rad, slot_obs, slot_trf, obs_at, trf)
+        min_h = np.where(active[:, :, None], h_fin[:, :, 1:], np.inf).min(axis=(1, 2))
+        status = "solved" if statuses <= {"solved"} else "solved (" + ", ".join(sorted(statuses)) + ")"
+        if fallback.any():
+            status = f"brake_fallback for {np.flatnonzero(fallback).tolist()} (osqp: {', '.join(sorted(statuses))})"
+        return MpcResult(success=not fallback.any(), status=status, iterations=total_it, solve_time_s=total_t,
+                         sqp_iterations=used, fallback=fallback, pos_m=p_fin, vel_mps=v_fin, u_mps2=out_u,
+                         theta=theta, omega_min=om_min, min_h_m=min_h, slack_max_m=slack, dual=dual)
 
-    def _retry(self, idx: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray, rad: FloatArray,
-               u_prev: FloatArray, ref: FloatArray, obs_at: list[Obstacles], trf: Traffic,
-               guess: FloatArray) -> MpcResult:
-        where = np.full(pos.shape[0], -1, dtype=np.int64)
-        where[idx] = np.arange(idx.size)
-        own = np.where(trf.owner >= 0, where[np.maximum(trf.owner, 0)], -1)
-        sub = Traffic(trf.pos_m, trf.radius_m, own)
-        res = self._sqp(pos[idx], vel[idx], goal[idx], rad[idx], u_prev[idx], ref[idx], obs_at, sub, guess[idx],
-                        self._scratch)
-        if res.success or idx.size == 1:
-            return res
-        half = idx.size // 2
-        args = (pos, vel, goal, rad, u_prev, ref, obs_at, trf, guess)
-        parts = [self._retry(idx[:half], *args), self._retry(idx[half:], *args)]
-        return MpcResult(
-            success=False, status=res.status, iterations=res.iterations + sum(p.iterations for p in parts),
-            solve_time_s=res.solve_time_s + sum(p.solve_time_s for p in parts),
-            sqp_iterations=res.sqp_iterations + sum(p.sqp_iterations for p in parts),
-            fallback=np.concatenate([p.fallback for p in parts]),
-            **{f: np.concatenate([getattr(p, f) for p in parts]) for f in
-               ("pos_m", "vel_mps", "u_mps2", "theta", "omega_min", "min_h_m")})
-
-    # -- pair selection (fixed over the SQP iterations) -----------------------------------------
-    def _select(self, pos: FloatArray, vel: FloatArray, rad: FloatArray, obs_at: list[Obstacles],
-                trf: Traffic) -> _Pairs:
+    # -- pieces ----------------------------------------------------------------------------------
+    def _reference(self, pos: FloatArray, vel: FloatArray, goal: FloatArray, a_max: FloatArray, v_max: FloatArray,
+                   ref_pos_m: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+        """(n, H+1, d) reference positions and velocities. The carrot: from the UAV's position
+        straight towards its goal, its speed ramping up from the UAV's speed along that line at
+        70 % of a_max to the cruise speed, and braking so it stops on the goal."""
         cfg, hor = self.config, self.config.horizon
-        n = pos.shape[0]
-        a_max, v_max = cfg.limits(pos.shape[1])
-        # Sound reach bound: |p_k - p_0| <= H dt (max(|v_0|, |v_max|) + dt |a_max| / 2).
+        n, d = pos.shape
+        ts = np.arange(hor + 1) * cfg.dt_s
+        if ref_pos_m is not None:
+            ref = np.broadcast_to(np.asarray(ref_pos_m, dtype=float), (n, hor + 1, d)).copy()
+            if not np.all(np.isfinite(ref)):
+                raise ControlError("ref_pos_m must be finite")
+            rv = np.gradient(ref, cfg.dt_s, axis=1) if hor >= 1 else np.zeros_like(ref)
+            return ref, rv
+        to_goal = goal - pos
+        dist = np.linalg.norm(to_goal, axis=1)
+        unit = to_goal / np.maximum(dist, 1e-9)[:, None]
+        cruise = float(v_max[0]) if cfg.cruise_speed_mps is None else min(cfg.cruise_speed_mps, float(v_max[0]))
+        acc = 0.7 * float(a_max[0])
+        v_along = np.maximum(np.einsum("nd,nd->n", vel, unit), 0.0)
+        speed = np.minimum(cruise, v_along[:, None] + acc * ts[None, :])
+        travelled = np.concatenate([np.zeros((n, 1)), np.cumsum(0.5 * (speed[:, 1:] + speed[:, :-1]) * cfg.dt_s,
+                                                                axis=1)], axis=1)
+        # Brake to stop at the goal: never faster than sqrt(2 a (dist - s)).
+        s = np.minimum(travelled, dist[:, None])
+        stop = np.sqrt(2.0 * acc * np.maximum(dist[:, None] - s, 0.0))
+        speed = np.minimum(speed, stop)
+        s = np.minimum(np.concatenate([np.zeros((n, 1)), np.cumsum(0.5 * (speed[:, 1:] + speed[:, :-1]) * cfg.dt_s,
+                                                                   axis=1)], axis=1), dist[:, None])
+        return pos[:, None] + s[..., None] * unit[:, None], speed[..., None] * unit[:, None]
+
+    def _select(self, pos: FloatArray, vel: FloatArray, rad: FloatArray, guess: FloatArray, obs_at: list[Obstacles],
+                trf: Traffic) -> tuple[IntArray, IntArray, BoolArray]:
+        """The K objects each UAV gets rows for: (n, K) obstacle index or -1, traffic index or -1,
+        and the active mask. Candidates within reach (k-d tree), ranked by their smallest h along
+        the guess."""
+        cfg, hor, k_slots = self.config, self.config.horizon, self.config.slots
+        n, d = pos.shape
+        a_max, v_max = cfg.limits(d)
         vbar = np.maximum(np.linalg.norm(vel, axis=1), np.linalg.norm(v_max))
         reach = hor * cfg.dt_s * (vbar + 0.5 * cfg.dt_s * np.linalg.norm(a_max)) + cfg.backoff_m
-        owner, obs_i, trf_i = [], [], []
+        cand_i, cand_o, cand_t, cand_h = [], [], [], []
         o0 = obs_at[0]
         if o0.count:
-            # k-d tree candidates (horizontal distance never exceeds the signed distance plus the
-            # radius, so the ball is conservative), then the exact test on the candidates only.
-            drift_all = hor * cfg.dt_s * (np.linalg.norm(o0.vel_mps, axis=1) + np.maximum(o0.radius_rate_mps, 0))
-            ball = reach + rad + float(np.max(o0.radius_m + o0.margin_m + drift_all)) + 1e-9
+            drift = hor * cfg.dt_s * (np.linalg.norm(o0.vel_mps, axis=1) + np.maximum(o0.radius_rate_mps, 0))
+            ball = reach + rad + float(np.max(o0.radius_m + o0.margin_m + drift)) + 1e-9
             ii, oo = _ball_pairs(pos[:, :2], ball, o0.pos_m[:, :2])
-            dist, _ = obstacle_distance(pos[ii], o0, oo)
-            keep = dist - o0.margin_m[oo] - rad[ii] <= reach[ii] + drift_all[oo]
-            owner.append(ii[keep])
-            obs_i.append(oo[keep])
-            trf_i.append(np.full(int(keep.sum()), -1))
+            if ii.size:
+                hmin = np.full(ii.size, np.inf)
+                for k in range(hor + 1):
+                    dist, _ = obstacle_distance(guess[ii, k], obs_at[k], oo)
+                    hmin = np.minimum(hmin, dist - obs_at[k].margin_m[oo] - rad[ii])
+                dist0, _ = obstacle_distance(pos[ii], o0, oo)
+                keep = dist0 - o0.margin_m[oo] - rad[ii] <= reach[ii] + drift[oo]
+                cand_i.append(ii[keep])
+                cand_o.append(oo[keep])
+                cand_t.append(np.full(int(keep.sum()), -1))
+                cand_h.append(hmin[keep])
         m = trf.pos_m.shape[0]
         if m and n:
             path = trf.pos_m[:, : hor + 1]
             spread = float(np.max(np.linalg.norm(path - path[:, :1], axis=2)))
             ball = reach + rad + float(np.max(trf.radius_m)) + cfg.pair_margin_m + spread + 1e-9
             ii, jj = _ball_pairs(pos, ball, path[:, 0])
-            gap = (np.linalg.norm(pos[ii, None] - path[jj], axis=2).min(axis=1)
-                   - rad[ii] - trf.radius_m[jj] - cfg.pair_margin_m) if ii.size else np.zeros(0)
-            mine = trf.owner[jj] == ii
-            keep = (gap <= reach[ii]) & ~mine
-            if cfg.max_traffic is not None and ii.size:
-                order = np.lexsort((np.where(mine, np.inf, gap), ii))  # by owner, nearest first
-                rank = np.empty_like(order)
-                start = np.searchsorted(ii[order], ii[order])
-                rank[order] = np.arange(order.shape[0]) - start
-                keep &= rank < cfg.max_traffic
-            owner.append(ii[keep])
-            obs_i.append(np.full(int(keep.sum()), -1))
-            trf_i.append(jj[keep])
-        if not owner:
-            z = np.zeros(0, dtype=np.int64)
-            return _Pairs(z, z, z, z, np.zeros(n, dtype=np.int64))
-        own = np.concatenate(owner).astype(np.int64)
-        order = np.argsort(own, kind="stable")
-        own = own[order]
-        per = np.bincount(own, minlength=n).astype(np.int64)
-        local = np.arange(own.shape[0]) - np.concatenate([[0], np.cumsum(per)[:-1]])[own]
-        return _Pairs(own, local, np.concatenate(obs_i)[order].astype(np.int64),
-                      np.concatenate(trf_i)[order].astype(np.int64), per)
+            keep = trf.owner[jj] != ii
+            ii, jj = ii[keep], jj[keep]
+            if ii.size:
+                sep = np.linalg.norm(guess[ii] - path[jj], axis=2) - (rad[ii] + trf.radius_m[jj]
+                                                                      + cfg.pair_margin_m)[:, None]
+                gap0 = (np.linalg.norm(pos[ii, None] - path[jj], axis=2).min(axis=1) - rad[ii] - trf.radius_m[jj]
+                        - cfg.pair_margin_m)
+                keep = gap0 <= reach[ii]
+                cand_i.append(ii[keep])
+                cand_o.append(np.full(int(keep.sum()), -1))
+                cand_t.append(jj[keep])
+                cand_h.append(sep.min(axis=1)[keep])
+        slot_obs = np.full((n, k_slots), -1, dtype=np.int64)
+        slot_trf = np.full((n, k_slots), -1, dtype=np.int64)
+        if not cand_i:
+            return slot_obs, slot_trf, np.zeros((n, k_slots), dtype=bool)
+        ci, co, ct, ch = (np.concatenate(x) for x in (cand_i, cand_o, cand_t, cand_h))
+        order = np.lexsort((ch, ci))  # by UAV, most threatening first
+        ci, co, ct = ci[order], co[order], ct[order]
+        first = np.searchsorted(ci, ci)
+        rank = np.arange(ci.size) - first
+        sel = rank < k_slots
+        slot_obs[ci[sel], rank[sel]] = co[sel]
+        slot_trf[ci[sel], rank[sel]] = ct[sel]
+        return slot_obs, slot_trf, (slot_obs >= 0) | (slot_trf >= 0)
 
-    def _geometry(self, pbar: FloatArray, rad: FloatArray, pairs: _Pairs, obs_at: list[Obstacles],
-                  trf: Traffic) -> tuple[FloatArray, FloatArray]:
-        """h and its unit (sub)gradient for every pair at every step of the trajectory pbar."""
-        hor, d = self.config.horizon, pbar.shape[2]
-        p = pairs.owner.shape[0]
-        h, g = np.empty((p, hor + 1)), np.empty((p, hor + 1, d))
-        is_obs = pairs.obs >= 0
-        io = np.flatnonzero(is_obs)
-        for k in range(hor + 1):
-            if io.size:
-                dist, grad = obstacle_distance(pbar[pairs.owner[io], k], obs_at[k], pairs.obs[io])
-                h[io, k] = dist - obs_at[k].margin_m[pairs.obs[io]] - rad[pairs.owner[io]]
-                g[io, k] = grad
-        it = np.flatnonzero(~is_obs)
-        if it.size:
-            diff = pbar[pairs.owner[it]] - trf.pos_m[pairs.trf[it], : hor + 1]
+    def _geometry(self, pbar: FloatArray, rad: FloatArray, slot_obs: IntArray, slot_trf: IntArray,
+                  obs_at: list[Obstacles], trf: Traffic, linearise: bool = False) -> tuple[FloatArray, FloatArray]:
+        """h (n, K, H+1) and unit gradients (n, K, H+1, d) of every slot along pbar (0 where unused);
+        `linearise`: the (h, g) to build rows from (see _face_the_uav), not the true h."""
+        hor = self.config.horizon
+        n, k_slots = slot_obs.shape
+        d = pbar.shape[2]
+        h = np.zeros((n, k_slots, hor + 1))
+        g = np.zeros((n, k_slots, hor + 1, d))
+        ui, si = np.nonzero(slot_obs >= 0)
+        if ui.size:
+            oo = slot_obs[ui, si]
+            for k in range(hor + 1):
+                dist, grad = obstacle_distance(pbar[ui, k], obs_at[k], oo)
+                h[ui, si, k] = dist - obs_at[k].margin_m[oo] - rad[ui]
+                g[ui, si, k] = grad
+        ui, si = np.nonzero(slot_trf >= 0)
+        if ui.size:
+            jj = slot_trf[ui, si]
+            diff = pbar[ui] - trf.pos_m[jj, : hor + 1]
             norm = np.linalg.norm(diff, axis=2)
             unit = np.zeros_like(diff)
             ok = norm > 1e-12
             unit[ok] = diff[ok] / norm[ok][:, None]
             unit[~ok, 0] = 1.0  # coincident: any unit vector is a subgradient of the norm
-            h[it] = norm - (rad[pairs.owner[it]] + trf.radius_m[pairs.trf[it]] + self.config.pair_margin_m)[:, None]
-            g[it] = unit
+            h[ui, si] = norm - (rad[ui] + trf.radius_m[jj] + self.config.pair_margin_m)[:, None]
+            g[ui, si] = unit
+        if linearise:
+            self._face_the_uav(pbar, rad, slot_obs, slot_trf, obs_at, trf, h, g)
         return h, g
 
-    # -- the QP ------------------------------------------------------------------------------------
-    def _sqp(self, pos: FloatArray, vel: FloatArray, goal: FloatArray, rad: FloatArray, u_prev: FloatArray,
-             ref: FloatArray, obs_at: list[Obstacles], trf: Traffic, guess: FloatArray,
-             qp: PersistentQP) -> MpcResult:
-        cfg, hor = self.config, self.config.horizon
-        n, d = pos.shape
-        dt, nx = cfg.dt_s, 2 * d
-        a_max, v_max = cfg.limits(d)
-        pairs = self._select(pos, vel, rad, obs_at, trf)
-        per = pairs.per_uav
-        n_slack = hor if cfg.cbf_slack_weight is not None else 0
-        nvar_u = hor * 3 * d + per * hor + hor + n_slack  # [x_1..x_H, u_0..u_{H-1}, omega, Theta, slack] per UAV
-        var0 = np.concatenate([[0], np.cumsum(nvar_u)[:-1]]).astype(np.int64)
-        nv = int(nvar_u.sum())
-        n_dyn, n_cbf = n * nx * hor, int(per.sum()) * hor
-        r_bnd, r_cbf = n_dyn, n_dyn + nv
-        r_clf = r_cbf + n_cbf
-        key = ("mpc", n, d, hor, per.tobytes())
-        ks = np.arange(hor)
-        xcol = var0[:, None, None] + ks[None, :, None] * nx + np.arange(nx)  # (n, H, 2d): x_{k+1}
-        ucol = var0[:, None, None] + hor * nx + ks[None, :, None] * d + np.arange(d)  # (n, H, d)
-        tcol = var0[:, None] + hor * 3 * d + (per * hor)[:, None] + ks  # (n, H)
-        scol = tcol + hor  # (n, H), only used with cbf_slack_weight
+    def _face_the_uav(self, pbar: FloatArray, rad: FloatArray, slot_obs: IntArray, slot_trf: IntArray,
+                      obs_at: list[Obstacles], trf: Traffic, h: FloatArray, g: FloatArray) -> None:
+        """Where the guess runs INTO an object (h < 0 at k >= 1), its gradient there can point the
+        wrong way (past the centre it points on through). Use instead the supporting half-plane
+        that faces the UAV's current position: g = unit(p_0 - c_k) horizontally and the row
+        g^T (p - c_k) >= R, which still lies outside the disc / cylinder / other UAV (any unit g
+        gives an inner approximation)."""
+        hor = self.config.horizon
+        bad = h[:, :, 1:] < 0.0
+        if not bad.any():
+            return
+        ui, si, kk = np.nonzero(bad)
+        kk = kk + 1
+        centre = np.zeros((ui.size, pbar.shape[2]))
+        size = np.zeros(ui.size)
+        is_obs = slot_obs[ui, si] >= 0
+        for k in np.unique(kk[is_obs]):
+            sel = np.flatnonzero(is_obs & (kk == k))
+            oo = slot_obs[ui[sel], si[sel]]
+            centre[sel] = obs_at[k].pos_m[oo]
+            size[sel] = obs_at[k].radius_m[oo] + obs_at[k].margin_m[oo] + rad[ui[sel]]
+        sel = np.flatnonzero(~is_obs)
+        if sel.size:
+            jj = slot_trf[ui[sel], si[sel]]
+            centre[sel] = trf.pos_m[jj, np.minimum(kk[sel], hor)]
+            size[sel] = trf.radius_m[jj] + rad[ui[sel]] + self.config.pair_margin_m
+        face = pbar[ui, 0] - centre
+        face[:, 2:] = 0.0  # horizontal: a vertical half-space also bounds a capped cylinder
+        norm = np.linalg.norm(face, axis=1)
+        ok = norm > 1e-9
+        unit = np.zeros_like(face)
+        unit[ok] = face[ok] / norm[ok, None]
+        unit[~ok, 0] = 1.0
+        g[ui, si, kk] = unit
+        h[ui, si, kk] = np.einsum("nd,nd->n", unit, pbar[ui, kk] - centre) - size
 
-        # Dynamics (equality rows): x_{k+1} - A x_k - B u_k = 0, the k = 0 row carries x_0.
-        rows_d = np.arange(n_dyn).reshape(n, hor, nx)
-        dr = [rows_d, rows_d[..., :d], rows_d[..., d:]]
-        dc = [xcol, ucol, ucol]
-        dv = [np.ones(xcol.shape), np.full(ucol.shape, -0.5 * dt**2), np.full(ucol.shape, -dt)]
-        if hor > 1:
-            prev = xcol[:, :-1]  # x_k for k >= 1 feeds row k
-            rk = rows_d[:, 1:]
-            dr += [rk, rk[..., :d]]
-            dc += [prev, prev[..., d:]]
-            dv += [np.full(prev.shape, -1.0), np.full(prev[..., d:].shape, -dt)]
-        dyn_rhs = np.zeros((n, hor, nx))
-        # Positions are decision variables relative to each UAV's own start (x - pos): the rows
-        # then carry metres of motion, not the absolute coordinates, which keeps OSQP's tolerances
-        # meaningful far from the origin (a batch lays rounds out kilometres apart).
-        dyn_rhs[:, 0, :d] = dt * vel
-        dyn_rhs[:, 0, d:] = vel
-        # Variable bounds.
-        lo_v, hi_v = np.full(nv, -np.inf), np.full(nv, np.inf)
-        vcol = xcol[..., d:]
-        lo_v[vcol.ravel()], hi_v[vcol.ravel()] = np.tile(-v_max, n * hor), np.tile(v_max, n * hor)
-        lo_v[ucol.ravel()], hi_v[ucol.ravel()] = np.tile(-a_max, n * hor), np.tile(a_max, n * hor)
-        wcol = (var0[pairs.owner] + hor * 3 * d + pairs.local * hor)[:, None] + ks  # (P, H)
-        lo_v[wcol.ravel()], hi_v[wcol.ravel()] = 0.0, 1.0
-        lo_v[tcol.ravel()] = 0.0
-        if n_slack:
-            lo_v[scol.ravel()] = 0.0
-        # Linear cost terms.
-        q = np.zeros(nv)
-        wpos = np.full(hor, cfg.a_x)
-        wpos[-1] = cfg.a_terminal
-        q[xcol[..., :d]] = -2.0 * wpos[None, :, None] * (ref[:, 1:] - pos[:, None])
-        q[ucol[:, 0]] += -2.0 * cfg.a_u_tilde * u_prev
-        q[wcol] = -2.0 * cfg.c_omega
-        if n_slack:
-            q[scol] = float(cfg.cbf_slack_weight)
+    def _primal_guess(self, lay: _Layout, pos: FloatArray, vel: FloatArray, u: FloatArray) -> FloatArray:
+        n = pos.shape[0]
+        p, v = rollout(np.zeros_like(pos), vel, u, self.config.dt_s)
+        x = np.zeros((n, lay.nv))
+        x[:, lay.pcol], x[:, lay.vcol], x[:, lay.ucol] = p[:, 1:], v[:, 1:], u
+        x[:, lay.wcol] = 1.0
+        return x
 
-        def make_p() -> sp.csc_matrix:
-            diag = np.zeros(nv)
-            diag[xcol[..., :d]] = 2.0 * wpos[None, :, None]
-            diag[xcol[:, -1, d:]] += 2.0 * cfg.a_terminal_vel
-            wdu = cfg.a_du / dt**2
-            du_count = np.full(hor, 2.0)
-            du_count[[0, -1]] = 1.0 if hor > 1 else 0.0
-            diag[ucol] = 2.0 * cfg.a_u + 2.0 * wdu * du_count[None, :, None]
-            diag[ucol[:, 0]] += 2.0 * cfg.a_u_tilde
-            diag[wcol] = 2.0 * cfg.c_omega
-            diag[tcol] = 2.0 * cfg.c_theta
-            if n_slack:
-                diag[scol] = 2.0 * float(cfg.cbf_slack_weight)
-            mat = sp.diags(diag, format="coo")
-            if hor > 1:  # coupling of u_{k-1} and u_k from the rate term, upper triangle only
-                r_, c_ = ucol[:, :-1].ravel(), ucol[:, 1:].ravel()
-                mat = mat + sp.coo_matrix((np.full(r_.shape, -2.0 * wdu), (r_, c_)), shape=(nv, nv))
-            return sp.csc_matrix(mat)
+    def _qp(self, lay: _Layout, idx: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray,
+            u_prev: FloatArray, ref: FloatArray, ref_vel: FloatArray, a_max: FloatArray, v_max: FloatArray,
+            pbar: FloatArray, h: FloatArray, g: FloatArray, active: BoolArray, x0: FloatArray,
+            y0: FloatArray) -> tuple[BoolArray, FloatArray, FloatArray, int, float, str]:
+        """Values of the fixed pattern for UAVs idx, one padded block-diagonal OSQP solve."""
+        cfg, hor, d, dt = self.config, self.config.horizon, lay.d, self.config.dt_s
+        n = idx.size
+        p0, v0, gl = pos[idx], vel[idx], goal[idx]
+        pb = pbar[idx]
+        pb_loc = pb - p0[:, None]
+        sides, k_slots = lay.sides, lay.slots
+        # Polygon normals, rotated so a vertex points along the way to the goal.
+        way = ref[idx, -1, :2] - p0[:, :2]  # the reference's direction (the goal's if it stands still)
+        way = np.where(np.linalg.norm(way, axis=1, keepdims=True) > 0.1, way, gl[:, :2] - p0[:, :2])
+        heading = np.arctan2(way[:, 1], way[:, 0])
+        ang = heading[:, None] + (np.arange(sides) + 0.5) * (2 * np.pi / sides)
+        nx, ny = np.cos(ang), np.sin(ang)  # (n, sides)
+        face = np.cos(np.pi / sides)
+        vals: list[FloatArray] = []
 
-        pbar = guess
-        total_it, total_t, used, status = 0, 0.0, 0, "not solved"
-        best: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
-        retried = False
-        while used < cfg.sqp_iterations + int(retried):
-            h, g = self._geometry(pbar, rad, pairs, obs_at, trf)
-            h0 = h[:, :1]
-            h_ref = np.maximum(h[:, :hor], np.minimum(0.0, h0) * (1.0 - cfg.gamma) ** ks)
-            crow = r_cbf + np.arange(n_cbf).reshape(-1, hor)  # pairs are sorted by owner, as is wcol
-            pc = xcol[pairs.owner][..., :d]  # (P, H, d) p_{k+1} columns
-            p_loc = pbar - pos[:, None]
-            cbf_lo = np.einsum("pkd,pkd->pk", g[:, 1:], p_loc[pairs.owner, 1:]) - h[:, 1:] + cfg.backoff_m
-            # CLF rows, V linearised at pbar: V(p) ~ a^T p + C with a = 2 (pbar - goal).
-            av = 2.0 * (pbar - goal[:, None])
-            cv = np.sum((pbar - goal[:, None]) ** 2, axis=2) - np.sum(av * p_loc, axis=2)
-            cv[:, 0] = np.sum((pos - goal) ** 2, axis=1)  # V(x_0) is exact: x_0 is data
-            lrow = r_clf + np.arange(n * hor).reshape(n, hor)
-            parts_r = dr + [r_bnd + np.arange(nv), np.repeat(crow[..., None], d, 2), crow,
-                            np.repeat(lrow[..., None], d, 2), lrow]
-            parts_c = dc + [np.arange(nv), pc, wcol, xcol[..., :d], tcol]
-            parts_v = dv + [np.ones(nv), g[:, 1:], -(1.0 - cfg.gamma) * h_ref, av[:, 1:], np.full((n, hor), -1.0)]
-            if n_slack and n_cbf:
-                parts_r.append(crow)
-                parts_c.append(scol[pairs.owner])
-                parts_v.append(np.ones(crow.shape))
-            if hor > 1:
-                parts_r.append(np.repeat(lrow[:, 1:, None], d, 2))
-                parts_c.append(xcol[:, :-1, :d])
-                parts_v.append(-(1.0 - cfg.alpha) * av[:, 1:hor])
-            a_rows = np.concatenate([np.ravel(x) for x in parts_r]).astype(np.int64)
-            a_cols = np.concatenate([np.ravel(x) for x in parts_c]).astype(np.int64)
-            a_vals = np.concatenate([np.ravel(x) for x in parts_v]).astype(float)
-            clf_hi = (1.0 - cfg.alpha) * cv[:, :hor] - cv[:, 1:]
-            lower = np.concatenate([dyn_rhs.ravel(), lo_v, cbf_lo.ravel(), np.full(n * hor, -np.inf)])
-            upper = np.concatenate([dyn_rhs.ravel(), hi_v, np.full(n_cbf, np.inf), clf_hi.ravel()])
-            sol = qp.solve(key, make_p, q, a_rows, a_cols, a_vals, lower, upper)
-            self.qp_count += 1
-            total_it, total_t, used, status = total_it + sol.iterations, total_t + sol.run_time_s, used + 1, sol.status
-            if not sol.solved:
-                if best is None and not retried:
-                    # Re-linearise around the braking rollout: it satisfies its own linearised rows
-                    # whenever braking is truly safe, so this QP is feasible in that case.
-                    retried = True
-                    pbar = rollout(pos, vel, brake_plan(vel, a_max, hor, dt), dt)[0]
-                    continue
-                break
-            u = np.clip(sol.x[ucol], -a_max, a_max)
-            p_new, v_new = rollout(pos, vel, u, dt)
-            omega = sol.x[wcol] if n_cbf else np.ones((0, hor))
-            best = (p_new, v_new, u, np.maximum(sol.x[tcol], 0.0))
-            step = float(np.max(np.abs(p_new - pbar)))
-            pbar = p_new
-            if step < cfg.sqp_tol_m:
-                break
-        fb = np.zeros(n, dtype=bool)
-        if best is None:
-            u = brake_plan(vel, a_max, hor, dt)
-            p_new, v_new = rollout(pos, vel, u, dt)
-            best, fb[:] = (p_new, v_new, u, np.zeros((n, hor))), True
-            status, omega = f"brake_fallback (osqp: {status})", np.ones((pairs.owner.shape[0], hor))
-        elif status != "solved":
-            status = f"solved (sqp stopped early: {status})"
-        h_fin, _ = self._geometry(best[0], rad, pairs, obs_at, trf)
-        min_h, om_min = np.full(n, np.inf), np.ones(n)
-        if pairs.owner.size:
-            np.minimum.at(min_h, pairs.owner, h_fin[:, 1:].min(axis=1))
-            np.minimum.at(om_min, pairs.owner, omega.min(axis=1))
-        return MpcResult(success=not fb.any(), status=status, iterations=total_it, solve_time_s=total_t,
-                         sqp_iterations=used, fallback=fb, pos_m=best[0], vel_mps=best[1], u_mps2=best[2],
-                         theta=best[3], omega_min=np.clip(om_min, 0.0, 1.0), min_h_m=min_h)
+        def put(v: Any, shape: tuple[int, ...]) -> None:
+            vals.append(np.broadcast_to(np.asarray(v, dtype=float), (n, *shape)).reshape(n, -1))
 
+        put(1.0, (hor, d))
+        put(-1.0, (hor - 1, d))
+        put(-dt, (hor - 1, d))
+        put(-0.5 * dt**2, (hor, d))
+        put(1.0, (hor, d))
+        put(-1.0, (hor - 1, d))
+        put(-dt, (hor, d))
+        for _ in range(2):  # acceleration then velocity polygon
+            put(nx[:, None, :], (hor, sides))
+            put(ny[:, None, :], (hor, sides))
+            if d == 3:
+                put(1.0, (hor,))
+        gk = np.where(active[:, :, None, None], g[:, :, 1:], 0.0)  # (n, K, H, d)
+        put(np.transpose(gk, (0, 2, 1, 3)), (hor, k_slots, d))
+        put(np.where(active, 1.0, 0.0)[:, None, :], (hor, k_slots))
+        h0 = h[:, :, :1]
+        h_ref = np.maximum(h[:, :, :hor], np.minimum(0.0, h0) * (1.0 - cfg.gamma) ** np.arange(hor))
+        put(np.transpose(np.where(active[:, :, None], -(1.0 - cfg.gamma) * h_ref, 0.0), (0, 2, 1)), (hor, k_slots))
+        # CLF rows in V / V0 (normalised), V linearised at pbar: V(p) ~ a^T p_loc + c.
+        v0n = np.maximum(np.sum((p0 - gl) ** 2, axis=1), 1.0)[:, None]
+        av = 2.0 * (pb - gl[:, None]) / v0n[:, :, None]
+        cv = (np.sum((pb - gl[:, None]) ** 2, axis=2) / v0n - np.sum(av * pb_loc, axis=2))
+        cv[:, 0] = np.sum((p0 - gl) ** 2, axis=1) / v0n[:, 0]
+        put(av[:, 1:], (hor, d))
+        put(-(1.0 - cfg.alpha) * av[:, 1:hor], (hor - 1, d))
+        put(-1.0, (hor,))
+        put(1.0, (hor,))
+        put(1.0, (hor,))
+        put(1.0, (hor, k_slots))
+        a_vals = np.concatenate(vals, axis=1)[:, lay.order]  # (n, nnz) in CSC order
+        # Bounds.
+        lo, hi = np.full((n, lay.m), -np.inf), np.full((n, lay.m), np.inf)
+        rhs_p = np.zeros((n, hor, d))
+        rhs_v = np.zeros((n, hor, d))
+        rhs_p[:, 0], rhs_v[:, 0] = dt * v0, v0
+        lo[:, lay.r_dp], hi[:, lay.r_dp] = rhs_p, rhs_p
+        lo[:, lay.r_dv], hi[:, lay.r_dv] = rhs_v, rhs_v
+        a_face, v_face = float(a_max[0]) * face, float(v_max[0]) * face
+        hi[:, lay.r_au[:, :sides]] = a_face
+        # A UAV already beyond the speed polygon may take the braking it can to get back in.
+        v_along = (nx * v0[:, :1] + ny * v0[:, 1:2])[:, None, :]  # (n, 1, sides)
+        steps = (np.arange(hor) + 1)[None, :, None]
+        hi[:, lay.r_av[:, :sides]] = np.maximum(v_face, v_along - steps * dt * a_face * 0.98)
+        if d == 3:
+            lo[:, lay.r_au[:, sides]], hi[:, lay.r_au[:, sides]] = -a_max[2], a_max[2]
+            vz = np.abs(v0[:, 2:3]) - np.arange(1, hor + 1)[None] * dt * a_max[2] * 0.98
+            lim = np.maximum(v_max[2], vz)
+            lo[:, lay.r_av[:, sides]], hi[:, lay.r_av[:, sides]] = -lim, lim
+        cbf_lo = np.einsum("nkhd,nhd->nhk", gk, pb_loc[:, 1:]) - np.transpose(h[:, :, 1:], (0, 2, 1)) + cfg.backoff_m
+        lo[:, lay.r_cbf] = np.where(active[:, None, :], cbf_lo, -np.inf)
+        hi[:, lay.r_clf] = (1.0 - cfg.alpha) * cv[:, :hor] - cv[:, 1:]
+        lo[:, lay.r_bs], lo[:, lay.r_bt] = 0.0, 0.0
+        lo[:, lay.r_bw], hi[:, lay.r_bw] = 0.0, 1.0
+        # Linear cost.
+        q = np.zeros((n, lay.nv))
+        wpos = np.full(hor, cfg.w_track)
+        wpos[-1] = cfg.w_terminal
+        q[:, lay.pcol] = -2.0 * wpos[None, :, None] * (ref[idx, 1:] - p0[:, None])
+        q[:, lay.vcol] = -2.0 * cfg.w_vel * ref_vel[idx, 1:]
+        q[:, lay.ucol[0]] += -2.0 * cfg.w_u_tilde * u_prev[idx]
+        q[:, lay.scol] = cfg.slack_linear
+        q[:, lay.wcol] = -2.0 * cfg.c_omega
+        # Pad to the bucket with inert copies of the first UAV's data (solved, ignored).
+        nb = _bucket(n)
+        pad = nb - n
+        if pad:
+            q = np.concatenate([q, np.repeat(q[:1], pad, 0)])
+            lo = np.concatenate([lo, np.repeat(lo[:1], pad, 0)])
+            hi = np.concatenate([hi, np.repeat(hi[:1], pad, 0)])
+            a_vals = np.concatenate([a_vals, np.repeat(a_vals[:1], pad, 0)])
+            x0 = np.concatenate([x0, np.repeat(x0[:1], pad, 0)])
+            y0 = np.concatenate([y0, np.repeat(y0[:1], pad, 0)])
+        key = (d, nb)
+        solver = self._solvers.get(key)
+        if solver is None:
+            p_mat = sp.block_diag([self._p_one(lay)] * nb, format="csc")
+            a_mat = lay.block_a(nb)
+            a_mat.data = a_vals.ravel()
+            solver = osqp.OSQP()
+            solver.setup(sp.triu(p_mat, format="csc"), q.ravel(), a_mat, lo.ravel(), hi.ravel(), **self._settings)
+            self._solvers[key] = solver
+            self._p_cache[key] = sp.triu(p_mat, format="csc")
+            self.setup_count += 1
+        else:
+            solver.update(q=q.ravel(), l=lo.ravel(), u=hi.ravel(), Ax=a_vals.ravel())
+        solver.warm_start(x=x0.ravel(), y=y0.ravel())
+        res = solver.solve(raise_error=False)
+        self.qp_count += 1
+        status = str(res.info.status)
+        iters, run_t = int(res.info.iter), float(res.info.run_time)
+        self.iterations.append(iters)
+        self.qp_times_s.append((n, run_t))
+        x = np.asarray(res.x, dtype=float).reshape(nb, lay.nv) if res.x is not None else np.full((nb, lay.nv), np.nan)
+        y = np.asarray(res.y, dtype=float).reshape(nb, lay.m) if res.y is not None else np.zeros((nb, lay.m))
+        a_now = self._a_blocks.get(key)
+        if a_now is None:
+            a_now = self._a_blocks[key] = lay.block_a(nb)
+        a_now.data = a_vals.ravel()
+        if self._keep_problem:
+            self._last = (self._p_cache[key], a_now.copy(), q.ravel(), lo.ravel(), hi.ravel(), x.ravel(), y.ravel())
+        usable = status in ("solved", "solved inaccurate", "maximum iterations reached")
+        ok = np.full(n, usable) & np.all(np.isfinite(x[:n]), axis=1)
+        if usable and status != "solved":
+            # An unconverged iterate is used only where its own rows nearly hold (checked on the
+            # residual of each UAV's block); the rest brake.
+            z = (a_now @ x.ravel()).reshape(nb, lay.m)[:n]
+            viol = np.maximum(lo[:n] - z, 0.0) + np.maximum(z - hi[:n], 0.0)
+            ok &= np.nan_to_num(viol, nan=np.inf).max(axis=1) < 0.05
+        return ok, x[:n], y[:n], iters, run_t, status
+
+    _keep_problem = False  # tests set True to inspect problem()
 
 # -- event triggering (eq 37-38) ---------------------------------------------------------------
 @dataclass(frozen=True)
@@ -641,37 +910,40 @@ def trigger_batch(trigger: EventTrigger, config: MpcConfig, has_plan: BoolArray,
     return out
 
 
+
+
 @dataclass(frozen=True)
 class ControlStep:
     u_mps2: FloatArray  # (n, d) inputs to apply now
     fired: BoolArray  # (n,) which UAVs' triggers fired
     reasons: tuple[tuple[str, ...], ...]
-    results: tuple[MpcResult, ...]  # MPC solves of this step (priority rounds after the first)
+    results: tuple[MpcResult, ...]  # MPC solves of this step (one per priority wave)
     ref_pos_m: FloatArray | None = None  # (n, d) plan state the input starts from (a setpoint to track)
     ref_vel_mps: FloatArray | None = None
 
 
 class EventTriggeredMpc:
-    """Cluster controller: checks every UAV's trigger, re-solves the fired ones together as one
-    block-diagonal problem (each avoiding the others' published plans, non-cooperatively), plays
-    cached plans otherwise.
+    """Cluster controller: checks every UAV's trigger, re-solves the fired ones, plays cached
+    plans otherwise.
 
-    Solving simultaneously against each other's OLD plans can yield new plans that conflict, and
-    the next tick would flip-flop. The GCS is central, so it breaks the tie by priority: a fired
-    UAV whose new plan conflicts with a lower-index UAV's plan re-solves against the fresh plans
-    (at most max_rounds solves per tick; what is left is caught by the trigger next tick).
-    solve_count counts MPC solves; uav_solve_count the UAV plans they produced.
+    Cooperative priority (the GCS is central): fired UAVs are solved in waves by index. A fired
+    UAV waits for every fired lower-index UAV that could meet it within a horizon, and then plans
+    against their FRESH plans (and everybody else's published plans); so of any two UAVs the
+    higher-index one always sees the other's current plan and no two fresh plans are made
+    against each other's stale ones. Fired UAVs without such a conflict share a wave, so all
+    rounds of a benchmark (laid out far apart) and non-interacting UAVs are solved in one
+    block-diagonal OSQP call per wave. A UAV whose plan still conflicts with a lower-index
+    UAV's after the waves re-solves once more in the same step (max_waves bounds the calls).
 
-    Everything per UAV is an array (plans (n, H+1, d)), triggers are evaluated for all UAVs at
-    once with k-d tree candidate pairs, so one controller can carry many independent clusters
-    (e.g. benchmark rounds laid out far apart) at the cost of one OSQP call per tick. `active`
-    leaves UAVs out (landed, retired): they are neither checked, solved nor published."""
+    solve_count counts MPC solves (QP batches); uav_solve_count the UAV plans they produced.
+    Everything per UAV is an array; `active` leaves UAVs out (landed, retired): they are neither
+    checked, solved nor published."""
 
     def __init__(self, config: MpcConfig, n_uav: int, trigger: EventTrigger | None = None,
-                 max_rounds: int = 3) -> None:
-        if n_uav < 1 or max_rounds < 1:
-            raise ControlError("n_uav and max_rounds must be >= 1")
-        self.config, self.n_uav, self.max_rounds = config, n_uav, max_rounds
+                 max_waves: int = 8) -> None:
+        if n_uav < 1 or max_waves < 1:
+            raise ControlError("n_uav and max_waves must be >= 1")
+        self.config, self.n_uav, self.max_waves = config, n_uav, max_waves
         self.trigger = trigger or EventTrigger(dt_s=config.dt_s, pair_margin_m=config.pair_margin_m,
                                                min_remaining_steps=max(1, config.horizon // 2))
         if abs(self.trigger.dt_s - config.dt_s) > 1e-12:
@@ -681,11 +953,14 @@ class EventTriggeredMpc:
         self._plan_pos: FloatArray | None = None
         self._plan_vel: FloatArray | None = None
         self._plan_u: FloatArray | None = None
+        self._dual: FloatArray | None = None
         self._offset = np.zeros(n_uav, dtype=np.int64)
         self._u_last: FloatArray | None = None
         self.trigger_counts: Counter[str] = Counter()
         self.uav_solve_count = 0
         self.steps = 0
+        self.fallback_count = 0
+        self.slack_plans = 0  # plans that had to relax a D-CBF row (s > 1 cm)
 
     @property
     def solve_count(self) -> int:
@@ -702,10 +977,21 @@ class EventTriggeredMpc:
             assert self._plan_pos is not None and self._plan_vel is not None
             idx = np.clip(self._offset[has], 0, hor)[:, None] + ks[None, :]
             inside = np.minimum(idx, hor)
-            rows = has[:, None]
-            tail = self._plan_pos[rows, inside]
+            tail = self._plan_pos[has[:, None], inside]
             extra = np.maximum(idx - hor, 0)[..., None] * dt * self._plan_vel[has, hor][:, None]
             out[has] = tail + extra
+        return out
+
+    def _shifted_u(self, idx: IntArray, d: int) -> FloatArray:
+        """(len(idx), H, d) the cached inputs from each plan's current step on, zero past its end."""
+        hor = self.config.horizon
+        out = np.zeros((idx.size, hor, d))
+        if self._plan_u is None:
+            return out
+        has = self._has_plan[idx]
+        k = np.clip(self._offset[idx], 0, hor)[:, None] + np.arange(hor)[None]
+        tail = self._plan_u[idx[:, None], np.minimum(k, hor - 1)]
+        out[has] = np.where((k < hor)[..., None], tail, 0.0)[has]
         return out
 
     def _candidates(self, pos: FloatArray, vel: FloatArray, rad: FloatArray,
@@ -728,19 +1014,37 @@ class EventTriggeredMpc:
         where = np.full(n, -1, dtype=np.int64)
         where[idx] = np.arange(idx.size)
         ref = None if ref_pos_m is None else np.asarray(ref_pos_m, dtype=float)[idx]
+        warm = None if self._dual is None else self._dual[idx]
         res = self.mpc.solve(pos[idx], vel[idx], goal[idx], rad[idx], obstacles=obstacles,
                              traffic=Traffic(pub[act], rad[act], where[act]), u_prev_mps2=self._u_last[idx],
-                             ref_pos_m=ref, guess_pos_m=pub[idx])
+                             ref_pos_m=ref, guess_pos_m=pub[idx], guess_u_mps2=self._shifted_u(idx, d),
+                             warm_dual=warm)
         self.uav_solve_count += idx.size
+        self.fallback_count += int(res.fallback.sum())
+        self.slack_plans += int((res.slack_max_m > 0.01).sum())
         if self._plan_pos is None:
             self._plan_pos, self._plan_vel = np.zeros((n, hor + 1, d)), np.zeros((n, hor + 1, d))
             self._plan_u = np.zeros((n, hor, d))
+        if res.dual is not None:
+            if self._dual is None or self._dual.shape[1] != res.dual.shape[1]:
+                self._dual = np.zeros((n, res.dual.shape[1]))
+            self._dual[idx] = res.dual
         assert self._plan_vel is not None and self._plan_u is not None
         self._plan_pos[idx], self._plan_vel[idx], self._plan_u[idx] = res.pos_m, res.vel_mps, res.u_mps2
         self._has_plan[idx] = True
         # A braking plan is played for this step but not cached: the UAV re-solves next tick.
         self._offset[idx] = np.where(res.fallback, -1, 0)
         return res
+
+    def _conflicted(self, pos: FloatArray, vel: FloatArray, rad: FloatArray, ci: IntArray, cj: IntArray) -> BoolArray:
+        """(n,) UAVs i whose published plan comes within the pair distance of a plan of j < i."""
+        bad = np.zeros(pos.shape[0], dtype=bool)
+        if ci.size:
+            pub = self._published(pos, vel)
+            gap = (np.linalg.norm(pub[ci] - pub[cj], axis=2).min(axis=1)
+                   - (rad[ci] + rad[cj] + self.config.pair_margin_m))
+            bad[ci[gap <= 0]] = True
+        return bad
 
     def step(self, pos_m: FloatArray, vel_mps: FloatArray, goal_m: FloatArray, radius_m: float | FloatArray,
              obstacles: Obstacles | None = None, ref_pos_m: FloatArray | None = None,
@@ -778,20 +1082,24 @@ class EventTriggeredMpc:
             fired |= masks[r]
         reasons = tuple(tuple(r for r in names if masks[r][i]) for i in range(n))
         results: list[MpcResult] = []
-        todo = np.flatnonzero(fired)
         ci, cj = cand
         lower = cj < ci  # j < i: j has priority over i
         ci, cj = ci[lower], cj[lower]
-        while todo.size and len(results) < self.max_rounds:
-            results.append(self._solve(todo, act, pos, vel, goal, rad, obstacles, ref_pos_m))
-            if ci.size == 0:
-                break
-            pub = self._published(pos, vel)
-            gap = (np.linalg.norm(pub[ci] - pub[cj], axis=2).min(axis=1)
-                   - (rad[ci] + rad[cj] + self.config.pair_margin_m))
-            bad = np.zeros(n, dtype=bool)
-            bad[ci[gap <= 0]] = True
-            todo = np.flatnonzero(bad & fired)
+        todo = fired.copy()
+        times = np.zeros(n, dtype=np.int64)  # solves of each UAV in this step
+        while len(results) < self.max_waves:
+            if not todo.any():
+                # Fresh plans can still conflict (a slack, a lower-index UAV that changed plan
+                # after a higher one was planned against it): re-solve those once more.
+                todo = self._conflicted(pos, vel, rad, ci, cj) & on & (times < 2)
+                if not todo.any():
+                    break
+            waiting = np.zeros(n, dtype=bool)
+            waiting[ci[todo[ci] & todo[cj]]] = True
+            wave = np.flatnonzero(todo & ~waiting)
+            results.append(self._solve(wave, act, pos, vel, goal, rad, obstacles, ref_pos_m))
+            times[wave] += 1
+            todo[wave] = False
         u = np.zeros((n, d))
         ref_p, ref_v = pos.copy(), vel.copy()
         has = np.flatnonzero(self._has_plan & on)
