@@ -60,6 +60,7 @@ class Mission(Base):
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)  # the request as validated
     plan: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     vehicle_progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # sysid -> items reached
+    sample_count: Mapped[int] = mapped_column(Integer, default=0)  # kept by the flush, not counted per read
     message: Mapped[str] = mapped_column(Text, default="")  # why it failed / was interrupted
     # Submission to the moment every vehicle accepted its mission / offboard setpoints, ms.
     first_setpoint_ms: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -116,6 +116,9 @@ class Service:
         for k, url in enumerate(self.settings.gcs_urls):
             await self.gcs.connect(url, name=f"link{k}")
         self._flusher = asyncio.create_task(self._flush_loop())
+        # Start the evaluation worker now: spawning it imports numpy, scipy and matplotlib (seconds of
+        # CPU), better before the first mission than in the middle of the traffic.
+        await self._off_loop(_warm_up)
 
     async def stop(self) -> None:
         for run in list(self.running.values()):
@@ -375,6 +378,8 @@ class Service:
                                  site_id=r.site_id) for r in batch)
                 self.metrics.samples.inc(len(batch))
                 m = s.get(Mission, rec.mission_id)
+                if m is not None:
+                    m.sample_count = (m.sample_count or 0) + len(batch)
                 if m is not None and m.status in ACTIVE:
                     m.progress = rec.fraction
                     if rec.vehicle_progress:
@@ -437,8 +442,7 @@ class Service:
             m = s.get(Mission, mission_id)
             if m is None:
                 raise ServiceError(404, f"no mission {mission_id}")
-            count = s.scalar(select(func.count()).select_from(Sample).where(Sample.mission_id == mission_id))
-            return _mission_json(m, count)
+            return _mission_json(m, m.sample_count or 0)
 
     def list_missions(self, status: str | None, kind: str | None, limit: int, offset: int) -> list[dict]:
         with self.sessions() as s:
@@ -447,7 +451,7 @@ class Service:
                 q = q.where(Mission.status == status)
             if kind:
                 q = q.where(Mission.kind == kind)
-            return [_mission_json(m, None) for m in s.scalars(q).all()]
+            return [_mission_json(m, m.sample_count or 0, brief=True) for m in s.scalars(q).all()]
 
     def result(self, mission_id: int) -> dict:
         m = self.mission_dict(mission_id)
@@ -573,18 +577,29 @@ class Service:
         return {s: {"ok": True, "error": None} for s in ids}
 
 
-def _mission_json(m: Mission, sample_count: int | None) -> dict:
+GEOMETRY_FIELDS = ("area", "route", "sites")
+
+
+def _mission_json(m: Mission, sample_count: int | None, brief: bool = False) -> dict:
+    """brief (listings): the spec without its geometry, which can be hundreds of points."""
     def iso(t: dt.datetime | None) -> str | None:
         return None if t is None else t.isoformat()
 
     out = {"id": m.id, "type": m.kind, "owner": m.owner, "status": m.status, "progress": round(m.progress, 4),
            "message": m.message, "vehicles": [leg["sysid"] for leg in (m.plan or {}).get("legs", [])],
-           "spec": m.spec, "vehicle_progress": m.vehicle_progress, "created_at": iso(m.created_at),
+           "spec": {k: v for k, v in m.spec.items() if k not in GEOMETRY_FIELDS} if brief else m.spec,
+           "vehicle_progress": m.vehicle_progress, "created_at": iso(m.created_at),
            "started_at": iso(m.started_at), "finished_at": iso(m.finished_at),
            "first_setpoint_ms": m.first_setpoint_ms}
     if sample_count is not None:
         out["samples"] = sample_count
     return out
+
+
+def _warm_up() -> bool:
+    import mission.evaluate  # noqa: F401 - the import is the point
+
+    return True
 
 
 def _json_safe(x):
