@@ -278,10 +278,27 @@ def _plan(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: Fleet
         route = planning.patrol_route(line, spec.laps, inset_m=0.0)
         area_coords = []
     route = np.asarray(route, dtype=float)
-    legs = [VehicleLeg(s, [], spec.altitude_m, layers[s], spec.speed_mps) for s in sysids]
+    legs = [VehicleLeg(s, slot_path.tolist(), spec.altitude_m, layers[s], spec.speed_mps)
+            for s, slot_path in zip(sysids, formation_paths(route, spec.formation, len(sysids), spec.spacing_m),
+                                    strict=True)]
     return MissionPlan("patrol", origin, legs, route_ne=route.tolist(),
                        extra={"formation": spec.formation, "spacing_m": spec.spacing_m, "laps": spec.laps,
                               "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords}), starts
+
+
+def formation_paths(route: np.ndarray, shape: str, n: int, spacing_m: float) -> list[np.ndarray]:
+    """Each slot's path along a patrol route (the slot offset turned with each leg's heading).
+
+    What the formation flies is decided by the central consensus loop; these paths are what the
+    plan export shows per UAV, and what a UAV would fly on its own if it had to."""
+    from gcs.cli import formation_for
+
+    formation = formation_for(shape, n, spacing_m)
+    seg = np.diff(route, axis=0)
+    headings = np.arctan2(seg[:, 1], seg[:, 0])
+    headings = np.append(headings, headings[-1]) if len(headings) else np.zeros(len(route))
+    offsets = np.stack([formation.offsets_ned(float(h))[:, :2] for h in headings], axis=1)  # (n, M, 2)
+    return [route + offsets[k] for k in range(n)]
 
 
 def _site_ids(props: list[dict]) -> list[int]:

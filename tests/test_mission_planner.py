@@ -165,3 +165,14 @@ def test_return_leg_is_checked_to_home_not_to_where_the_vehicle_is():
     obstacle = Obstacles((end / 2)[None], np.array([5.0]))
     leg = plan_mission(spec, far, FRAME, MissionLimits(obstacles=obstacle)).legs[0]
     assert leg.transit_out, "the way home detours"
+
+
+def test_patrol_plan_gives_each_uav_its_slot_path():
+    route = {"type": "LineString", "coordinates": [lonlat(-20, 10), lonlat(-20, 90)]}
+    plan = plan_mission(PatrolSpec(vehicles=3, route=route, formation="line", spacing_m=8), view(), FRAME)
+    paths = [np.asarray(leg.waypoints_ne) for leg in plan.legs]
+    assert all(len(p) == len(plan.route_ne) for p in paths)
+    # a line abreast 8 m apart, across an eastward route: the slots differ in north by 8 m
+    norths = sorted(round(float(p[0][0] - plan.route_ne[0][0])) for p in paths)
+    assert norths[1] - norths[0] == 8 and norths[2] - norths[1] == 8
+    assert qgc_plan(plan.legs[0], plan.frame)["mission"]["items"][2]["command"] == M.MAV_CMD_NAV_WAYPOINT
