@@ -352,14 +352,9 @@ class Grade:
 
 
 # -- samples ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SampleEvaluation:
-    values: dict[str, float]
-    waterbody: str
-    memberships: dict[str, tuple[float, ...]]  # per indicator, classes I..V
-    single_factor_classes: dict[str, int]  # GB 3838 class of each indicator alone (6 = worse than V)
-    indicator_weights: dict[str, float]
-    ph_compliant: bool
+class _Graded:
+    """pi, water_class and mild_pollution of an evaluation, read off its grade."""
+
     grade: Grade
 
     @property
@@ -373,6 +368,17 @@ class SampleEvaluation:
     @property
     def mild_pollution(self) -> bool:
         return self.grade.mild_pollution
+
+
+@dataclass(frozen=True)
+class SampleEvaluation(_Graded):
+    values: dict[str, float]
+    waterbody: str
+    memberships: dict[str, tuple[float, ...]]  # per indicator, classes I..V
+    single_factor_classes: dict[str, int]  # GB 3838 class of each indicator alone (6 = worse than V)
+    indicator_weights: dict[str, float]
+    ph_compliant: bool
+    grade: Grade
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -426,7 +432,7 @@ def evaluate_sample(values: Mapping[str, float], waterbody: str = "river", *,
 
 # -- sites -----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class SiteEvaluation:
+class SiteEvaluation(_Graded):
     site: int | str | None
     waterbody: str
     periods: dict[str, SampleEvaluation]
@@ -434,18 +440,6 @@ class SiteEvaluation:
     consistency_ratio: float
     annual_derived: bool  # the annual mean was computed from the other periods
     grade: Grade
-
-    @property
-    def pi(self) -> float:
-        return self.grade.pi
-
-    @property
-    def water_class(self) -> int:
-        return self.grade.water_class
-
-    @property
-    def mild_pollution(self) -> bool:
-        return self.grade.mild_pollution
 
     def to_dict(self) -> dict[str, Any]:
         return {
