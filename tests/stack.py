@@ -135,8 +135,8 @@ def world_home() -> tuple[float, float, float]:
 
 
 @contextlib.contextmanager
-def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0) -> Iterator[Stack]:
-    db_url = f"sqlite:///{tmp_path / 'uavcluster.db'}"
+def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: str | None = None) -> Iterator[Stack]:
+    db_url = db_url or f"sqlite:///{tmp_path / 'uavcluster.db'}"
     commander = officer_token(db_url, "alice", "commander")
     observer = officer_token(db_url, "bob", "observer")
     with run_sim(tmp_path, vehicles, speedup, extra=["--world", str(WORLD)]) as sim:
