@@ -8,18 +8,28 @@ Setup (documented choices where the paper is silent):
   5-10 m/s speed range) at 20 m. Its start is the point that minimises the worst UAV's lower
   bound below (a grid search), i.e. where the formation can be joined soonest.
 - Control: complete communication graph, consensus law eq 15 (see gcs/control/consensus.py),
-  sampled every 0.2 s, PSO velocity over 7 steps of 0.2 s; the chains are integrated on the
-  GCS side and streamed as position/velocity/acceleration setpoints every 20 ms to the
-  emulator's vehicles (nonlinear eq 3 physics with their PX4-style onboard controller).
+  sampled every 0.2 s, PSO velocity over 7 steps of 0.2 s with the chain's own response as
+  its model and the rest of the join as its tail cost (gcs/control/pso.py); with a PSO
+  velocity the law's position terms act inside a 1 m band. The chains are integrated on the
+  GCS side and streamed as position/velocity setpoints every 20 ms to the emulator's vehicles
+  (nonlinear eq 3 physics with their PX4-style onboard controller, MPC_XY_VEL_MAX set to the
+  10 m/s limit), with a PID acceleration correction on each vehicle's tracking error and a
+  drag feed-forward (gcs/control/tracking.py). The chain's acceleration is not sent as
+  feed-forward: the emulator's cascade derives it from its own smoothed velocity setpoint and
+  would count it twice.
+- The UAVs fly 8 s of trimmed straight cruise before t = 0 and pass Table 1's positions then.
 - Limits (eq 18): speed 5-10 m/s (5 m/s as a minimum along the track), 5 m/s^2 horizontal
-  acceleration (PX4's MPC_ACC_HOR_MAX), 8 m/s^3 jerk, 45 deg tilt.
+  acceleration (PX4's MPC_ACC_HOR_MAX), 8 m/s^3 jerk, 45 deg tilt. They are checked on the
+  vehicles (max_speed_mps, min_along_track_speed_mps, max_accel_mps2); the chains fly inside
+  them (9.65 m/s, 5.3 m/s along, 4.2 m/s^2) because the vehicles lag their chains a little.
 
 Lower bound: for each UAV, the relative displacement d to its slot (the slot moves with the
 reference). Any manoeuvre's average relative velocity d/T lies in the convex set of feasible
 velocities minus the reference's, which bounds T from below; so do the time-optimal rest-to-rest
 bounds of the issue (T = 2 sqrt(d/a) if d <= v^2/a, else d/v + v/a) on the along-track axis
 (relative speed limit 10 - 7.5 ahead, 7.5 - 5 behind) and on the cross-track axis (relative
-speed limit sqrt(10^2 - 7.5^2)). The bound is the largest of these, for the worst UAV.
+speed limit sqrt(10^2 - 5^2), the largest cross-track speed in the set). The bound is the
+largest of these, for the worst UAV, with the full eq 18 limits (not the chains' margins).
 
 Prints one JSON object last: converge_time_s, lower_bound_s, ratio, final_error_m,
 disturbed_final_error_m, no_pso_converge_time_s, max_speed_mps, max_accel_mps2, and more.
@@ -40,8 +50,8 @@ import numpy as np
 from gcs.control.consensus import ConsensusFormation, ConsensusGains, Leader, Limits, ReferenceState
 from gcs.control.formation import Formation
 from gcs.control.graph import Graph
-from gcs.control.pso import VelocityPso
-from gcs.control.tracking import TrackingIntegrator
+from gcs.control.pso import PsoSettings, VelocityPso
+from gcs.control.tracking import TrackingPid
 
 TABLE1 = Path(__file__).parent / "data" / "paper_table1_initial_conditions.csv"
 RANGES_M = (0.0, 10.0, 20.0, 10.0, 20.0)
@@ -95,7 +105,11 @@ def lower_bound_s(start_xy: np.ndarray, slots_xy: np.ndarray, limits: Limits, re
     a = limits.horizontal_acc_max_mps2
     v_ahead = limits.speed_max_mps - ref_speed
     v_behind = ref_speed - (limits.along_track_min_mps or 0.0)
-    v_cross = math.sqrt(max(limits.speed_max_mps**2 - ref_speed**2, 0.0))
+    # Across the track the relative speed is the absolute one: at most sqrt(v_max^2 - v_min^2),
+    # reached while dropping back at the along-track minimum (sqrt(v_max^2 - v_ref^2), used
+    # before, is no bound: it let UAV 4's bound, 12.36 s, exceed a feasible 10.3 s join).
+    v_min = min(limits.along_track_min_mps or 0.0, limits.speed_max_mps)
+    v_cross = math.sqrt(max(limits.speed_max_mps**2 - v_min**2, 0.0))
     per_uav = []
     for d in slots_xy - start_xy:
         along, cross = float(d @ e), float(d @ c)
@@ -123,14 +137,17 @@ class RunTrace:
     err_xy_m: np.ndarray  # (T, n, 2) signed north/east error
     vel_err_mps: np.ndarray  # (T, n)
     pos_m: np.ndarray  # (T, n, 3)
-    speed_mps: np.ndarray  # (T, n) plant
+    speed_mps: np.ndarray  # (T, n) plant, horizontal
+    along_mps: np.ndarray  # (T, n) plant, along the reference heading
     accel_mps2: np.ndarray  # (T, n) plant, horizontal
     sp_speed_mps: np.ndarray  # (T, n) setpoints
     sp_accel_mps2: np.ndarray
+    chain_err_m: np.ndarray  # (T, n) GCS chain to slot
+    lag_m: np.ndarray  # (T, n) vehicle to its chain
     slots_m: np.ndarray  # (T, n, 3)
 
-    def converge_time_s(self, tol: float = TOLERANCE_M) -> float | None:
-        bad = np.nonzero((self.err_m > tol).any(axis=1))[0]
+    def converge_time_s(self, tol: float = TOLERANCE_M, err: np.ndarray | None = None) -> float | None:
+        bad = np.nonzero(((self.err_m if err is None else err) > tol).any(axis=1))[0]
         if len(bad) == 0:
             return 0.0
         if bad[-1] == len(self.t_s) - 1:
@@ -138,17 +155,52 @@ class RunTrace:
         return float(self.t_s[bad[-1] + 1])
 
 
-def fly(seconds: float, use_pso: bool, disturbance: float | None, seed: int = 0) -> tuple[RunTrace, dict]:
+def _send(fleet, pos_m: np.ndarray, vel_mps: np.ndarray, acc_mps2: np.ndarray) -> None:
+    """One frame: every vehicle's offboard setpoint (fleet frame -> its local frame), then the physics."""
+    from autopilot_sim.vehicle import OffboardTarget
+
+    for v in fleet.vehicles:
+        i = v.index
+        v.set_offboard_target(OffboardTarget(pos_m[i] - fleet.origins_ned[i], vel_mps[i].copy(), acc_mps2[i].copy(),
+                                             HEADING_RAD, math.nan, fleet.time_s))
+    for _s in range(fleet.steps_per_frame):
+        fleet.step()
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    """How the GCS side flies the join (the plant and its PX4 cascade are the emulator's)."""
+
+    # The chains' limits sit a little inside eq 18's so that the vehicles, which lag their
+    # chains by a few tenths of a second, stay inside them too.
+    chain_speed_max_mps: float = 9.65
+    chain_acc_max_mps2: float = 4.2
+    chain_along_min_mps: float = 5.3
+    # Share of the chain acceleration sent as feed-forward. The emulator's cascade already
+    # accelerates its own jerk-limited copy of the velocity setpoint and adds the setpoint's
+    # acceleration on top, so sending the chain's counted it twice (9.7 m/s^2 measured).
+    acc_feedforward: float = 0.0
+    tracking: bool = True
+    onboard_params: tuple[tuple[str, float], ...] = (("MPC_XY_VEL_MAX", 10.0),)
+    join_band_m: float = 1.0
+    preroll_s: float = 8.0
+
+
+def fly(seconds: float, use_pso: bool, disturbance: float | None, seed: int = 0,
+        options: FlyOptions | None = None) -> tuple[RunTrace, dict]:
     from autopilot_sim import Fleet, FleetConfig, World
 
+    opt = options or FlyOptions()
     angles, start_xy = load_table1()
     n = len(angles)
     formation = Formation.from_bearings(angles, RANGES_M, "table1")
-    limits = Limits()
+    limits = Limits()  # eq 18, what is checked and what the bound uses
+    chain_limits = Limits(speed_max_mps=opt.chain_speed_max_mps, along_track_min_mps=opt.chain_along_min_mps,
+                          acc_max_mps2=opt.chain_acc_max_mps2)
     graph = Graph.complete(n)
     gains = ConsensusGains.pole_placed(2.0, velocity_share=0.3)
-    ctrl = ConsensusFormation(graph, formation, gains, limits)
-    pso = VelocityPso(limits)
+    ctrl = ConsensusFormation(graph, formation, gains, chain_limits, join_band_m=opt.join_band_m)
+    pso = VelocityPso(chain_limits, PsoSettings(response_gains=ctrl.velocity_response()))
     lead0 = np.append(best_leader_start(start_xy, formation, limits), -ALTITUDE_M)
     ref_vel = np.array([math.cos(HEADING_RAD), math.sin(HEADING_RAD), 0.0]) * REF_SPEED_MPS
 
@@ -156,20 +208,26 @@ def fly(seconds: float, use_pso: bool, disturbance: float | None, seed: int = 0)
         return Leader(lead0 + ref_vel * t, ref_vel, HEADING_RAD)
 
     world = World(spawn=[{"north_m": float(x), "east_m": float(y)} for x, y in start_xy])
-    fleet = Fleet(FleetConfig(vehicles=n, seed=seed, disturbance_mps2=disturbance), world)
+    fleet = Fleet(FleetConfig(vehicles=n, seed=seed, disturbance_mps2=disturbance,
+                              param_overrides=dict(opt.onboard_params)), world)
     start = np.column_stack([start_xy, np.full(n, -ALTITUDE_M)])
-    fleet.start_airborne(start, np.tile(ref_vel, (n, 1)))
+    tracker = TrackingPid(n, speed_max_mps=limits.speed_max_mps)
+    # Trimmed cruise: the UAVs fly straight at the reference velocity for `preroll_s` and pass
+    # Table 1's positions at t = 0, so the onboard integrators and the drag estimate have settled
+    # (teleporting them there at 7.5 m/s with zero integrators starts with drag unbalanced).
+    fleet.start_airborne(start - ref_vel * opt.preroll_s, np.tile(ref_vel, (n, 1)))
+    frame = fleet.frame_dt_s
+    for k in range(int(round(opt.preroll_s / frame))):
+        cruise = start - ref_vel * (opt.preroll_s - k * frame)
+        corr = tracker.update(cruise, np.tile(ref_vel, (n, 1)), fleet.state.pos_ned_m, fleet.state.vel_ned_mps, frame)
+        _send(fleet, cruise + ref_vel * frame, np.tile(ref_vel, (n, 1)), corr)
     chain = ReferenceState(start, np.tile(ref_vel, (n, 1)))
     rng = np.random.default_rng(seed)
-    frame = fleet.frame_dt_s
     frames_per_tick = int(round(CONTROL_DT_S / frame))
     ticks = int(round(seconds / CONTROL_DT_S))
     rows: dict[str, list] = {k: [] for k in RunTrace.__dataclass_fields__}
     v_star = None
     t = 0.0
-    from autopilot_sim.vehicle import OffboardTarget
-
-    tracker = TrackingIntegrator(n)
     for _ in range(ticks):
         # Feedback: a chain that lost its vehicle restarts from the measured state.
         far = tracker.needs_reseed(chain.pos_m, fleet.state.pos_ned_m)
@@ -179,19 +237,17 @@ def fly(seconds: float, use_pso: bool, disturbance: float | None, seed: int = 0)
             traj = np.stack([ctrl.slots(leader_at(t + h * CONTROL_DT_S))[:, :2]
                              for h in range(pso.settings.horizon_steps + 1)], axis=1)
             v_star = pso.solve(chain.pos_m, chain.vel_mps, traj, ref_vel, HEADING_RAD, rng, graph.adjacency,
-                               formation.relative(HEADING_RAD), warm_start_mps=v_star).velocity_mps
+                               formation.relative(HEADING_RAD), warm_start_mps=v_star, acc_mps2=chain.acc_mps2,
+                               jerk_mps3=chain.jerk_mps3).velocity_mps
         for _f in range(frames_per_tick):
-            # The integrator compares the chain and the vehicle at the same instant (now), then
-            # the setpoint is the chain one frame ahead plus the integrated offset.
-            tracker.update(chain.pos_m, fleet.state.pos_ned_m, frame)
+            # The tracking correction compares the chain and the vehicle at the same instant
+            # (now); the setpoint is then the chain one frame ahead plus the correction.
+            corr = (tracker.update(chain.pos_m, chain.vel_mps, fleet.state.pos_ned_m, fleet.state.vel_ned_mps, frame,
+                                   chain.acc_mps2)
+                    if opt.tracking else np.zeros((n, 3)))
             chain = ctrl.advance(chain, leader_at, t, frame, substeps=2, v_star=v_star)
-            sp_pos = chain.pos_m + tracker.offset_m
-            for v in fleet.vehicles:
-                i = v.index
-                v.set_offboard_target(OffboardTarget(sp_pos[i] - fleet.origins_ned[i], chain.vel_mps[i].copy(),
-                                                     chain.acc_mps2[i].copy(), HEADING_RAD, math.nan, fleet.time_s))
-            for _s in range(fleet.steps_per_frame):
-                fleet.step()
+            sp_acc = opt.acc_feedforward * chain.acc_mps2 + corr
+            _send(fleet, chain.pos_m, chain.vel_mps, sp_acc)
             t += frame
             slots = ctrl.slots(leader_at(t))
             e = fleet.state.pos_ned_m - slots
@@ -201,9 +257,12 @@ def fly(seconds: float, use_pso: bool, disturbance: float | None, seed: int = 0)
             rows["vel_err_mps"].append(np.linalg.norm(fleet.state.vel_ned_mps - ref_vel, axis=1))
             rows["pos_m"].append(fleet.state.pos_ned_m.copy())
             rows["speed_mps"].append(np.linalg.norm(fleet.state.vel_ned_mps[:, :2], axis=1))
+            rows["along_mps"].append(fleet.state.vel_ned_mps[:, :2] @ ref_vel[:2] / REF_SPEED_MPS)
             rows["accel_mps2"].append(np.linalg.norm(fleet.accel_ned_mps2[:, :2], axis=1))
             rows["sp_speed_mps"].append(np.linalg.norm(chain.vel_mps[:, :2], axis=1))
             rows["sp_accel_mps2"].append(np.linalg.norm(chain.acc_mps2[:, :2], axis=1))
+            rows["chain_err_m"].append(np.linalg.norm(chain.pos_m - slots, axis=1))
+            rows["lag_m"].append(np.linalg.norm(fleet.state.pos_ned_m - chain.pos_m, axis=1))
             rows["slots_m"].append(slots)
     trace = RunTrace(**{k: np.array(v) for k, v in rows.items()})
     bound, per_uav = lower_bound_s(start_xy, ctrl.slots(leader_at(0.0))[:, :2], limits, REF_SPEED_MPS, HEADING_RAD)
@@ -243,8 +302,15 @@ def run(args: argparse.Namespace) -> int:
         "disturbed_converge_time_s": _r(disturbed.converge_time_s(), 2),
         "no_pso_converge_time_s": _r(no_pso.converge_time_s(), 2),
         "no_pso_final_error_m": _r(no_pso.err_m[-1].max()),
+        "chain_converge_time_s": _r(ideal.converge_time_s(err=ideal.chain_err_m), 2),
         "max_speed_mps": _r(ideal.speed_mps.max()),
+        "min_along_track_speed_mps": _r(ideal.along_mps.min()),
         "max_accel_mps2": _r(ideal.accel_mps2.max()),
+        "max_lag_m": _r(ideal.lag_m.max()),
+        "disturbed_max_speed_mps": _r(disturbed.speed_mps.max()),
+        "disturbed_max_accel_mps2": _r(disturbed.accel_mps2.max()),
+        "no_pso_max_speed_mps": _r(no_pso.speed_mps.max()),
+        "no_pso_max_accel_mps2": _r(no_pso.accel_mps2.max()),
         "max_setpoint_speed_mps": _r(ideal.sp_speed_mps.max()),
         "max_setpoint_accel_mps2": _r(ideal.sp_accel_mps2.max()),
         "setpoint_constraint_violations": violations,

@@ -57,4 +57,15 @@ def formation_plots(out: Path, ideal, disturbed, no_pso) -> list[Path]:
 
     paths.append(_figure(out / "formation_pso_vs_consensus.png", "worst slot error [m]",
                          "Worst slot error, with and without PSO", compare, legend_size=9))
+
+    def limits(ax):
+        # Eq 18 on the vehicles: speed within [5, 10] m/s (5 along the track), 5 m/s^2.
+        ax.plot(ideal.t_s, ideal.speed_mps.max(axis=1), label="max speed [m/s]")
+        ax.plot(ideal.t_s, ideal.along_mps.min(axis=1), label="min along-track speed [m/s]")
+        ax.plot(ideal.t_s, ideal.accel_mps2.max(axis=1), label="max acceleration [m/s^2]")
+        for y in (5.0, 10.0):
+            ax.axhline(y, color="k", linestyle=":")
+
+    paths.append(_figure(out / "formation_limits.png", "value", "Vehicle speed and acceleration against eq 18",
+                         limits, legend_size=8))
     return paths

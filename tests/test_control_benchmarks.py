@@ -63,3 +63,50 @@ def test_tracking_integrator_removes_a_steady_lag_and_reseeds_far_vehicles():
     assert off[0, 0] > 0.5 * 0.9 * 5  # kept integrating the small lag
     assert off[1, 0] == 0.0  # too far to chase: not integrated
     assert tr.needs_reseed(ref, lagging).tolist() == [False, True]
+
+
+def _fly_soft_loop(tracker, seconds: float = 30.0, dt: float = 0.02) -> float:
+    """A vehicle with a soft position/velocity loop (P 0.95 -> P 1.8, like the emulator's cascade)
+    holding a point under a 0.6 sin(t) m/s^2 disturbance; returns the last 10 s's worst error."""
+    pos, vel = np.zeros((1, 3)), np.zeros((1, 3))
+    ref = np.zeros((1, 3))
+    worst = 0.0
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        corr = np.zeros((1, 3)) if tracker is None else tracker.update(ref, np.zeros((1, 3)), pos, vel, dt)
+        acc = 1.8 * (0.95 * (ref - pos) - vel) + corr + 0.6 * math.sin(t)
+        vel = vel + acc * dt
+        pos = pos + vel * dt
+        if t > seconds - 10:
+            worst = max(worst, float(np.linalg.norm(pos)))
+    return worst
+
+
+def test_tracking_pid_rejects_a_sinusoidal_disturbance_a_soft_loop_does_not():
+    from gcs.control.tracking import TrackingPid
+
+    alone = _fly_soft_loop(None)
+    corrected = _fly_soft_loop(TrackingPid(1))
+    assert alone > 0.5  # the onboard loop alone leaves more than the 0.5 m tolerance
+    assert corrected < 0.7 * alone and corrected < 0.4
+
+
+def test_tracking_pid_learns_drag_and_does_not_push_past_the_speed_limit():
+    from gcs.control.tracking import TrackingPid
+
+    tr = TrackingPid(1, speed_max_mps=10.0)
+    ref_v = np.array([[10.0, 0.0, 0.0]])
+    for _ in range(200):
+        corr = tr.update(np.array([[0.5, 0.0, 0.0]]), ref_v, np.zeros((1, 3)), ref_v, 0.02)
+    assert tr.drag_per_s[0] > 0.0  # a steady lag along the velocity became drag feed-forward
+    # At the speed limit only the drag feed-forward pushes forward, the PID part does not.
+    assert corr[0, 0] == pytest.approx(tr.drag_per_s[0] * 10.0)
+    with pytest.raises(ValueError):
+        tr.update(np.zeros((1, 3)), ref_v, np.zeros((1, 3)), ref_v, 0.0)
+
+
+def test_lower_bound_is_below_a_feasible_join():
+    """UAV 4's join: a point mass with the eq 18 limits does it in about 10.3 s (LP); the bound must be lower."""
+    limits = Limits()
+    bound, _ = bench_formation.lower_bound_s(np.zeros((1, 2)), np.array([[-73.0, -22.66]]), limits, 7.5, math.pi / 2)
+    assert 9.0 < bound < 10.3

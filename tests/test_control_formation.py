@@ -219,3 +219,75 @@ def test_pso_rejects_bad_shapes():
     with pytest.raises(ControlError):
         pso.solve(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 3, 2)), np.zeros(2), 0.0,
                   np.random.default_rng(0))
+
+
+def test_max_relative_speed_respects_the_speed_disc_and_the_along_track_minimum():
+    from gcs.control.pso import max_relative_speed
+
+    limits = Limits()  # 10 m/s, 5 m/s along the heading
+    lead = np.array([0.0, 7.5])  # east
+    dirs = np.array([[-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    r = max_relative_speed(dirs, lead, limits, math.pi / 2)
+    assert r == pytest.approx([math.sqrt(100 - 56.25), 2.5, 2.5])
+    diag = np.array([[-1.0, -1.0]]) / math.sqrt(2)
+    v = lead + max_relative_speed(diag, lead, limits, math.pi / 2)[0] * diag[0]
+    assert v[1] == pytest.approx(5.0) and np.linalg.norm(v) <= 10.0  # the along-track minimum binds
+
+
+def test_pso_crosses_to_an_abeam_slot_fast_without_dropping_back_to_the_minimum():
+    """A slot 80 m abeam: cross at speed, but keep near the leader's along-track speed (the
+    tail cost counts the along-track error that dropping back to 5 m/s would leave)."""
+    limits = Limits()
+    lead = np.array([0.0, 7.5])
+    pso = VelocityPso(limits, PsoSettings(particles=32, iterations=25))
+    steps = np.arange(8) * 0.2
+    slots = (np.array([-80.0, 0.0]) + lead * steps[:, None])[None]
+    res = pso.solve(np.zeros((1, 2)), lead[None], slots, lead, math.pi / 2, np.random.default_rng(1))
+    v = res.velocity_mps[0]
+    assert v[0] < -5.0  # crossing fast
+    assert v[1] > 6.5  # but not at the along-track minimum (5 m/s)
+    assert np.linalg.norm(v) <= 10.0 + 1e-9
+
+
+def test_pso_prediction_keeps_the_chain_limits():
+    limits = Limits(along_track_min_mps=None)
+    pso = VelocityPso(limits)
+    rng = np.random.default_rng(0)
+    cand = rng.uniform(-20, 20, (3, 10, 2))
+    traj, v_end = pso.predict(cand, np.zeros((3, 2)), rng.uniform(-5, 5, (3, 2)), np.zeros((3, 2)),
+                              np.zeros((3, 2)), 0.0)
+    assert traj.shape == (3, 10, 7, 2)
+    assert np.linalg.norm(v_end, axis=-1).max() <= limits.speed_max_mps + 1e-9
+    steps = np.diff(np.concatenate([np.zeros((3, 10, 1, 2)), traj], axis=2), axis=2) / 0.2
+    assert np.linalg.norm(steps, axis=-1).max() <= limits.speed_max_mps + 1e-9
+
+
+def test_chain_follows_an_optimiser_velocity_far_from_the_slot_and_settles_inside_the_band():
+    """With v* given, the position terms are saturated: 60 m from the slot the chain flies v*
+    (not the velocity a 60 m position error would demand); at the slot it is eq 15 again."""
+    n = 2
+    limits = Limits(along_track_min_mps=None)
+    ctrl = ConsensusFormation(Graph.complete(n), Formation.line(n, 10.0), ConsensusGains.pole_placed(2.0), limits,
+                              join_band_m=1.0)
+    lead = Leader(np.zeros(3), np.zeros(3), 0.0)
+    s = ReferenceState(np.array([[-60.0, -5.0, -20.0], [-60.0, 5.0, -20.0]]), np.zeros((n, 3)))
+    v_star = np.array([[3.0, 0.0], [3.0, 0.0]])
+    for k in range(50):
+        s = ctrl.advance(s, lambda _t: lead, k * 0.2, 0.2, 10, v_star=v_star)
+    # The saturated position term adds at most b g0 band / (m1 + b g1) = 16 * 1 / 32 m/s to v*.
+    kv = ctrl.velocity_response()[0]
+    offset = ctrl.gains.leader * ctrl.gains.gamma_xy[0] * 1.0 / kv
+    assert np.all(np.abs(s.vel_mps[:, :2] - v_star) <= offset + 0.02)
+    assert np.all(s.vel_mps[:, 0] < 4.0)  # eq 15 alone would fly at the 10 m/s limit here
+    with pytest.raises(ControlError):
+        ConsensusFormation(Graph.complete(n), Formation.line(n, 10.0), ConsensusGains.pole_placed(2.0), limits,
+                           join_band_m=0.0)
+
+
+def test_projection_drops_the_jerk_that_winds_up_a_saturated_acceleration():
+    limits = Limits(along_track_min_mps=None)
+    ctrl = ConsensusFormation(Graph.complete(1), Formation.line(1, 1.0), ConsensusGains.pole_placed(1.0), limits)
+    s = ReferenceState(np.zeros((1, 3)), np.zeros((1, 3)), acc_mps2=[[5.0, 0.0, 0.0]], jerk_mps3=[[6.0, 3.0, 0.0]])
+    ctrl.project(s, 0.0)
+    assert s.jerk_mps3[0, 0] == pytest.approx(0.0) and s.jerk_mps3[0, 1] == pytest.approx(3.0)
+    assert np.linalg.norm(s.acc_mps2[0, :2]) == pytest.approx(5.0)

@@ -147,17 +147,26 @@ def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
 
 
+def _drop_outward(x: np.ndarray, unit: np.ndarray, rows: np.ndarray) -> None:
+    """In place: remove from x[rows, :2] its positive component along the unit vectors `unit`."""
+    outward = np.sum(x[rows, :2] * unit, axis=1)
+    x[rows, :2] -= np.maximum(outward, 0.0)[:, None] * unit
+
+
 class ConsensusFormation:
     """Eq 15 over a graph for a formation, integrating the constrained chains."""
 
     def __init__(self, graph: Graph, formation: Formation, gains: ConsensusGains, limits: Limits | None = None,
-                 check_stability: bool = True):
+                 check_stability: bool = True, join_band_m: float = 1.0):
         if graph.n != formation.n:
             raise ControlError(f"graph has {graph.n} nodes but the formation {formation.n} slots")
         self.graph = graph
         self.formation = formation
         self.gains = gains
         self.limits = limits or Limits()
+        if join_band_m <= 0:
+            raise ControlError(f"join_band_m must be > 0, got {join_band_m}")
+        self.join_band_m = join_band_m
         # Sparse: a k-nearest graph of a big cluster keeps the law O(n).
         self.laplacian = sp.csr_matrix(graph.laplacian)
         if check_stability:
@@ -169,6 +178,12 @@ class ConsensusFormation:
     def n(self) -> int:
         return self.graph.n
 
+    def velocity_response(self) -> tuple[float, float, float]:
+        """(kv, ka, kj): how a chain's snap answers its own velocity error, acceleration and jerk
+        (u = -kv (v - v*) - ka a - kj j when the graph agrees), for predictors such as the PSO's."""
+        g, m, b = self.gains.gamma_xy, self.gains.velocity, self.gains.leader
+        return m[0] + b * g[1], m[1] + b * g[2], m[2] + b * g[3]
+
     def slots(self, leader: Leader) -> np.ndarray:
         return leader.pos_m + self.formation.offsets_ned(leader.heading_rad)
 
@@ -179,12 +194,25 @@ class ConsensusFormation:
         b = self.gains.leader
         lap = self.laplacian
         off = self.formation.offsets_ned(leader.heading_rad)
-        vs = np.broadcast_to(leader.vel_mps[:2], (self.n, 2)) if v_star is None else np.asarray(v_star)[:, :2]
         p, v, a, j = s.pos_m[:, :2], s.vel_mps[:, :2], s.acc_mps2[:, :2], s.jerk_mps3[:, :2]
-        consensus = lap @ (g0 * (p - off[:, :2]) + g1 * v + g2 * a + g3 * j)
-        # With a PSO velocity, the leader term's velocity error is taken against it too: the
-        # optimiser's v* is where the UAV should be heading now, the leader's only in the end.
-        pinned = b * (g0 * (p - leader.pos_m[:2] - off[:, :2]) + g1 * (v - vs) + g2 * a + g3 * j)
+        slot_err = p - leader.pos_m[:2] - off[:, :2]
+        if v_star is None:
+            vs = np.broadcast_to(leader.vel_mps[:2], (self.n, 2))
+            consensus = lap @ (g0 * (p - off[:, :2]) + g1 * v + g2 * a + g3 * j)
+        else:
+            # With an optimiser's velocity v* (PSO, eq 14) the join is the optimiser's: v* already
+            # closes the position loop with the limits and the braking distance in view, so the
+            # position terms act only inside `join_band_m` (saturated beyond it; eq 15 exactly
+            # inside, where the optimum tends to the leader's velocity), and the graph agrees on
+            # velocity *tracking errors* v - v* (UAVs joining from different sides need
+            # different velocities until they are in formation).
+            vs = np.asarray(v_star, dtype=float)[:, :2]
+            band = self.join_band_m
+            sat_err = slot_err * np.minimum(1.0, band / np.maximum(np.linalg.norm(slot_err, axis=1, keepdims=True),
+                                                                    1e-12))
+            consensus = lap @ (g0 * sat_err + g1 * (v - vs) + g2 * a + g3 * j)
+            slot_err = sat_err
+        pinned = b * (g0 * slot_err + g1 * (v - vs) + g2 * a + g3 * j)
         u_xy = -m1 * (v - vs) - m2 * a - m3 * j - consensus - pinned
         gz0, gz1 = self.gains.gamma_z
         q, qd = self.gains.altitude
@@ -198,7 +226,15 @@ class ConsensusFormation:
         lim = self.limits
         s.jerk_mps3[:, :2] = _clip_norm(s.jerk_mps3[:, :2], lim.jerk_max_mps3)
         s.jerk_mps3[:, 2] = 0.0
-        s.acc_mps2[:, :2] = _clip_norm(s.acc_mps2[:, :2], lim.horizontal_acc_max_mps2)
+        a_max = lim.horizontal_acc_max_mps2
+        acc_norm = np.linalg.norm(s.acc_mps2[:, :2], axis=1)
+        at_limit = acc_norm >= a_max * (1 - 1e-9)
+        if at_limit.any():
+            # Anti-windup: a jerk pushing the acceleration further out of its disc only winds up
+            # the jerk state (it would have to unwind before the acceleration can turn, which is
+            # an overshoot); keep only its tangential and inward parts.
+            _drop_outward(s.jerk_mps3, s.acc_mps2[at_limit, :2] / acc_norm[at_limit, None], at_limit)
+        s.acc_mps2[:, :2] = _clip_norm(s.acc_mps2[:, :2], a_max)
         s.acc_mps2[:, 2] = np.clip(s.acc_mps2[:, 2], -lim.vertical_acc_max_mps2, lim.vertical_acc_max_mps2)
         v = s.vel_mps
         projected = project_velocity(v[:, :2], lim, heading_rad)
@@ -207,8 +243,8 @@ class ConsensusFormation:
             # Drop the acceleration component pushing out of the set again (along the correction).
             push = v[moved, :2] - projected[moved]
             unit = push / np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-12)
-            outward = np.sum(s.acc_mps2[moved, :2] * unit, axis=1)
-            s.acc_mps2[moved, :2] -= np.maximum(outward, 0.0)[:, None] * unit
+            _drop_outward(s.acc_mps2, unit, moved)
+            _drop_outward(s.jerk_mps3, unit, moved)
         v[:, :2] = projected
         v[:, 2] = np.clip(v[:, 2], -lim.climb_max_mps, lim.descent_max_mps)
 
