@@ -293,6 +293,27 @@ def moving_state(mov0: np.ndarray, t: float, arena: dict) -> tuple[np.ndarray, n
     return p, v
 
 
+def seen_moving(mov0: np.ndarray, t: float, arena: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What every controller is told about the moving obstacles: (R, M', 2) positions and
+    velocities and (M',) radii. With bouncing walls each obstacle also comes with its mirror
+    images across the x wall and the y wall it is heading for: after a bounce the obstacle flies
+    exactly its image's straight line, so a constant-velocity prediction of the images foresees
+    the bounce (an image is always outside the arena, so it only matters near the wall)."""
+    pos, vel = moving_state(mov0, t, arena)
+    radius = mov0[0, :, 4] if mov0.ndim == 3 and mov0.shape[0] else np.zeros(0)
+    if arena.get("moving_walls", "bounce") != "bounce" or pos.shape[-2] == 0:
+        return pos, vel, radius
+    views_p, views_v = [pos], [vel]
+    for ax, (lo, hi) in enumerate(((arena["x_min"], arena["x_max"]), (arena["y_min"], arena["y_max"]))):
+        wall = np.where(vel[..., ax] > 0, hi, lo)
+        ip, iv = pos.copy(), vel.copy()
+        ip[..., ax] = 2.0 * wall - pos[..., ax]
+        iv[..., ax] = -vel[..., ax]
+        views_p.append(ip)
+        views_v.append(iv)
+    return np.concatenate(views_p, axis=-2), np.concatenate(views_v, axis=-2), np.tile(radius, 3)
+
+
 # -- methods -------------------------------------------------------------------------------------------
 @dataclass
 class World:
@@ -493,11 +514,13 @@ def _offset_obstacles(w: World, rounds: int, margin: float, dim: int = 2) -> Obs
 
 
 class CbfQpMethod(NoneMethod):
+    gamma: float | None = float(os.environ["CBF_GAMMA"]) if "CBF_GAMMA" in os.environ else None
     def __init__(self, uav: dict, rounds: int, **_: Any) -> None:
         super().__init__(uav)
         self.rounds = rounds
         self.filter = SafetyFilter(SafetyConfig(dt_s=DT_S, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
-                                                pair_margin_m=CTRL_MARGIN_M), dim=2)
+                                                pair_margin_m=CTRL_MARGIN_M, gamma=self.gamma,
+                                                norm_polygon_sides=8), dim=2)
         self.solves = 0
 
     def command(self, w: World) -> Command:
@@ -538,8 +561,12 @@ class MpcMethod(NoneMethod):
 
 
 def mpc_config(uav: dict) -> MpcConfig:
-    return MpcConfig(dt_s=DT_S, horizon=10, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
-                     pair_margin_m=CTRL_MARGIN_M)
+    tune = {"horizon": 15, "w_track": 0.1, "w_terminal": 0.5, "w_vel": 1.0, "slack_linear": 1e4,
+            "slack_quadratic": 1e3, "per_uav_solves": True, "backoff_m": 0.03,
+            "osqp_settings": {"eps_abs": 3e-3, "eps_rel": 3e-3, "adaptive_rho_interval": 25},
+            **json.loads(os.environ.get("MPC_TUNE", "{}"))}
+    return MpcConfig(dt_s=DT_S, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
+                     pair_margin_m=CTRL_MARGIN_M, **tune)
 
 
 class OrcaMethod(NoneMethod):
@@ -602,8 +629,9 @@ class OrcaMethod(NoneMethod):
         return Command("vel", w.pos, v_new, np.zeros_like(w.pos))
 
 
-def make_method(name: str, uav: dict, rounds: int, scene: Scene) -> Any:
-    kw = {"uav": uav, "rounds": rounds, "static": scene.static, "moving_r": scene.moving[:, 4]}
+def make_method(name: str, uav: dict, rounds: int, scene: Scene, arena: dict | None = None) -> Any:
+    n_views = 3 if (arena or ARENA).get("moving_walls", "bounce") == "bounce" else 1
+    kw = {"uav": uav, "rounds": rounds, "static": scene.static, "moving_r": np.tile(scene.moving[:, 4], n_views)}
     factories: dict[str, Callable[..., Any]] = {
         "dcbf_mpc_event": lambda **k: MpcMethod(always=False, **k),
         "dcbf_mpc_time": lambda **k: MpcMethod(always=True, **k),
@@ -625,7 +653,7 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
     round_of = np.repeat(np.arange(rounds), N_UAV)
     uav_index = np.tile(np.arange(N_UAV), rounds)
     guide = GuideField(scene.static, scene.goals, arena, r_uav)
-    ctrls = [make_method(m, uav, rounds, scene) for m in methods]
+    ctrls = [make_method(m, uav, rounds, scene, arena) for m in methods]
     alt = -arena.get("altitude_m", ARENA["altitude_m"])
     total = n_m * per
     plant = BatchPlant(total, physics_hz=physics_hz, frame_hz=FRAME_HZ)
@@ -651,7 +679,7 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
         pos3 = np.full((total, 3), np.nan)
         vel3 = np.zeros((total, 3))
         pos3[slot], vel3[slot] = plant.state.pos_ned_m, plant.state.vel_ned_mps
-        mp_pos, mp_vel = moving_state(mov0, t, arena)
+        mp_pos, mp_vel, mp_r = seen_moving(mov0, t, arena)
         sp_pos = np.full((total, frames, 3), np.nan)
         sp_vel = np.zeros((total, frames, 3))
         sp_acc = np.full((total, frames, 3), np.nan)
@@ -662,7 +690,7 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
             if not act.any():
                 continue
             w = World(np.nan_to_num(pos3[sl, :2], nan=0.0) + np.where(act, 0.0, 1e6 * (1 + np.arange(per)))[:, None],
-                      vel3[sl, :2], goal_xy, act, round_of, static, mp_pos, mp_vel, scene.moving[:, 4], guide,
+                      vel3[sl, :2], goal_xy, act, round_of, static, mp_pos, mp_vel, mp_r, guide,
                       uav_index)
             t0 = time.perf_counter()
             cmd = ctrl.command(w)

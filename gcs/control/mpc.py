@@ -92,6 +92,8 @@ class MpcConfig:
     polygon_sides: int = 8
     sqp_iterations: int = 2
     sqp_tol_m: float = 0.3
+    retry_slack_m: float | None = 0.01  # plans needing more slack are re-tried from other guesses
+    per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -308,6 +310,8 @@ class DcbfMpc:
         self.qp_count = 0  # OSQP solves
         self.setup_count = 0  # OSQP setups (one per batch bucket and dimension)
         self.iterations: list[int] = []  # OSQP iterations of every QP (a diagnostic)
+        self.retries = 0  # UAV plans re-tried from other guesses because they needed slack
+        self.retries_improved = 0
         self.qp_times_s: list[tuple[int, float]] = []  # (UAVs in the QP, OSQP run time)
 
     @property
@@ -405,6 +409,54 @@ class DcbfMpc:
             n, hor, d)
         x0 = self._primal_guess(lay, pos, vel, u0)
         y0 = np.zeros((n, lay.m)) if warm_dual is None or warm_dual.shape != (n, lay.m) else warm_dual
+        out_u, theta, om_min, slack, fallback, dual, stats = self._sqp(
+            lay, pos, vel, goal, rad, u_prev, ref, ref_vel, a_max, v_max, guess, x0, y0, slot_obs, slot_trf, active,
+            obs_at, trf)
+        total_it, total_t, used, statuses = stats
+        retry = np.flatnonzero((slack > cfg.retry_slack_m) & ~fallback) if cfg.retry_slack_m is not None else []
+        if len(retry):
+            # A plan that needs slack may only reflect where it was linearised: re-plan those UAVs
+            # from other guesses (brake; swerve left; swerve right) side by side in one QP and
+            # keep whichever needs the least slack.
+            alts = self._alternative_inputs(vel[retry], goal[retry] - pos[retry], a_max)
+            g_n = len(alts)
+            rep = np.repeat(retry, g_n)
+            u_alt = np.concatenate([a[:, None] for a in alts], axis=1).reshape(-1, hor, d)
+            p_alt, _ = rollout(pos[rep], vel[rep], u_alt, cfg.dt_s)
+            x_alt = self._primal_guess(lay, pos[rep], vel[rep], u_alt)
+            r_u, r_th, r_om, r_sl, r_fb, r_du, r_stats = self._sqp(
+                lay, pos[rep], vel[rep], goal[rep], rad[rep], u_prev[rep], ref[rep], ref_vel[rep], a_max, v_max,
+                p_alt, x_alt, np.zeros((rep.size, lay.m)), slot_obs[rep], slot_trf[rep], active[rep], obs_at, trf)
+            total_it, total_t, used = total_it + r_stats[0], total_t + r_stats[1], used + r_stats[2]
+            statuses |= r_stats[3]
+            r_sl = np.where(r_fb, np.inf, r_sl).reshape(retry.size, g_n)
+            best = np.argmin(r_sl, axis=1)
+            pick = r_sl[np.arange(retry.size), best] < slack[retry] - 1e-3
+            src = np.arange(retry.size) * g_n + best
+            for arr, alt in ((out_u, r_u), (theta, r_th), (om_min, r_om), (slack, r_sl.reshape(-1)), (dual, r_du)):
+                arr[retry[pick]] = alt[src[pick]]
+            self.retries += int(retry.size)
+            self.retries_improved += int(pick.sum())
+        if fallback.any():
+            out_u[fallback] = brake_plan(vel[fallback], a_max, hor, cfg.dt_s)
+        p_fin, v_fin = rollout(pos, vel, out_u, cfg.dt_s)
+        h_fin, _ = self._geometry(p_fin, rad, slot_obs, slot_trf, obs_at, trf)
+        min_h = np.where(active[:, :, None], h_fin[:, :, 1:], np.inf).min(axis=(1, 2))
+        status = "solved" if statuses <= {"solved"} else "solved (" + ", ".join(sorted(statuses)) + ")"
+        if fallback.any():
+            status = f"brake_fallback for {np.flatnonzero(fallback).tolist()} (osqp: {', '.join(sorted(statuses))})"
+        return MpcResult(success=not fallback.any(), status=status, iterations=total_it, solve_time_s=total_t,
+                         sqp_iterations=used, fallback=fallback, pos_m=p_fin, vel_mps=v_fin, u_mps2=out_u,
+                         theta=theta, omega_min=om_min, min_h_m=min_h, slack_max_m=slack, dual=dual)
+
+    # -- pieces ----------------------------------------------------------------------------------
+    def _sqp(self, lay: _Layout, pos: FloatArray, vel: FloatArray, goal: FloatArray, rad: FloatArray,
+             u_prev: FloatArray, ref: FloatArray, ref_vel: FloatArray, a_max: FloatArray, v_max: FloatArray,
+             guess: FloatArray, x0: FloatArray, y0: FloatArray, slot_obs: IntArray, slot_trf: IntArray,
+             active: BoolArray, obs_at: list[Obstacles], trf: Traffic) -> tuple[Any, ...]:
+        """Linearise and iterate for every row: inputs, Theta, omega_min, slack, fallback, duals, stats."""
+        cfg, hor = self.config, self.config.horizon
+        n, d = pos.shape
         out_u = np.zeros((n, hor, d))
         theta, om_min, slack = np.zeros((n, hor)), np.ones(n), np.zeros(n)
         fallback = np.zeros(n, dtype=bool)
@@ -430,30 +482,32 @@ class DcbfMpc:
             theta[todo[good]] = np.maximum(x[good][:, lay.tcol], 0.0)
             w = x[:, lay.wcol]
             om_min[todo[good]] = np.clip(np.where(active[todo][:, None, :], w, 1.0).min(axis=(1, 2)), 0.0, 1.0)[good]
-            slack[todo[good]] = np.maximum(x[good][:, lay.scol], 0.0).max(axis=1)
+            s_now = np.maximum(x[:, lay.scol], 0.0).max(axis=1)
+            slack[todo[good]] = s_now[good]
             dual[todo[good]] = y[good]
             if it == 0:  # a failed re-linearised QP keeps the first plan
                 fallback[todo] = ~good
             moved = np.abs(p_new - pbar[todo]).max(axis=(1, 2))
-            again = good & (moved > cfg.sqp_tol_m)
+            again = good & ((moved > cfg.sqp_tol_m) | (s_now > 0.01))
             pbar = pbar.copy()
             pbar[todo[good]] = p_new[good]
             x0[todo[good]] = x[good]
             y0[todo[good]] = y[good]
             todo = todo[again]
-        if fallback.any():
-            out_u[fallback] = brake_plan(vel[fallback], a_max, hor, cfg.dt_s)
-        p_fin, v_fin = rollout(pos, vel, out_u, cfg.dt_s)
-        h_fin, _ = self._geometry(p_fin, rad, slot_obs, slot_trf, obs_at, trf)
-        min_h = np.where(active[:, :, None], h_fin[:, :, 1:], np.inf).min(axis=(1, 2))
-        status = "solved" if statuses <= {"solved"} else "solved (" + ", ".join(sorted(statuses)) + ")"
-        if fallback.any():
-            status = f"brake_fallback for {np.flatnonzero(fallback).tolist()} (osqp: {', '.join(sorted(statuses))})"
-        return MpcResult(success=not fallback.any(), status=status, iterations=total_it, solve_time_s=total_t,
-                         sqp_iterations=used, fallback=fallback, pos_m=p_fin, vel_mps=v_fin, u_mps2=out_u,
-                         theta=theta, omega_min=om_min, min_h_m=min_h, slack_max_m=slack, dual=dual)
+        return out_u, theta, om_min, slack, fallback, dual, (total_it, total_t, used, statuses)
 
-    # -- pieces ----------------------------------------------------------------------------------
+    def _alternative_inputs(self, vel: FloatArray, to_goal: FloatArray, a_max: FloatArray) -> list[FloatArray]:
+        """(n, H, d) input guesses for a re-plan: brake, swerve left, swerve right (full lateral
+        acceleration across the direction of motion, or of the goal when hovering)."""
+        hor, d = self.config.horizon, vel.shape[1]
+        brake = brake_plan(vel, a_max, hor, self.config.dt_s)
+        way = np.where(np.linalg.norm(vel[:, :2], axis=1, keepdims=True) > 0.5, vel[:, :2], to_goal[:, :2])
+        way = way / np.maximum(np.linalg.norm(way, axis=1, keepdims=True), 1e-9)
+        left = np.zeros((vel.shape[0], hor, d))
+        left[:, :, 0], left[:, :, 1] = -way[:, None, 1], way[:, None, 0]
+        left *= 0.9 * float(a_max[0])
+        return [brake, left, -left]
+
     def _reference(self, pos: FloatArray, vel: FloatArray, goal: FloatArray, a_max: FloatArray, v_max: FloatArray,
                    ref_pos_m: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """(n, H+1, d) reference positions and velocities. The carrot: from the UAV's position
@@ -581,7 +635,8 @@ class DcbfMpc:
         wrong way (past the centre it points on through). Use instead the supporting half-plane
         that faces the UAV's current position: g = unit(p_0 - c_k) horizontally and the row
         g^T (p - c_k) >= R, which still lies outside the disc / cylinder / other UAV (any unit g
-        gives an inner approximation)."""
+        gives an inner approximation). Measured: a normal perpendicular to the relative motion
+        ("pass beside", one side per object) crashed 7 of 100 benchmark rounds where this did 4."""
         hor = self.config.horizon
         bad = h[:, :, 1:] < 0.0
         if not bad.any():
@@ -704,6 +759,8 @@ class DcbfMpc:
         q[:, lay.ucol[0]] += -2.0 * cfg.w_u_tilde * u_prev[idx]
         q[:, lay.scol] = cfg.slack_linear
         q[:, lay.wcol] = -2.0 * cfg.c_omega
+        if cfg.per_uav_solves:
+            return self._solve_each(lay, q, lo, hi, a_vals, x0, y0)
         # Pad to the bucket with inert copies of the first UAV's data (solved, ignored).
         nb = _bucket(n)
         pad = nb - n
@@ -714,19 +771,7 @@ class DcbfMpc:
             a_vals = np.concatenate([a_vals, np.repeat(a_vals[:1], pad, 0)])
             x0 = np.concatenate([x0, np.repeat(x0[:1], pad, 0)])
             y0 = np.concatenate([y0, np.repeat(y0[:1], pad, 0)])
-        key = (d, nb)
-        solver = self._solvers.get(key)
-        if solver is None:
-            p_mat = sp.block_diag([self._p_one(lay)] * nb, format="csc")
-            a_mat = lay.block_a(nb)
-            a_mat.data = a_vals.ravel()
-            solver = osqp.OSQP()
-            solver.setup(sp.triu(p_mat, format="csc"), q.ravel(), a_mat, lo.ravel(), hi.ravel(), **self._settings)
-            self._solvers[key] = solver
-            self._p_cache[key] = sp.triu(p_mat, format="csc")
-            self.setup_count += 1
-        else:
-            solver.update(q=q.ravel(), l=lo.ravel(), u=hi.ravel(), Ax=a_vals.ravel())
+        solver, a_now = self._solver(lay, nb, q, lo, hi, a_vals)
         solver.warm_start(x=x0.ravel(), y=y0.ravel())
         res = solver.solve(raise_error=False)
         self.qp_count += 1
@@ -736,21 +781,77 @@ class DcbfMpc:
         self.qp_times_s.append((n, run_t))
         x = np.asarray(res.x, dtype=float).reshape(nb, lay.nv) if res.x is not None else np.full((nb, lay.nv), np.nan)
         y = np.asarray(res.y, dtype=float).reshape(nb, lay.m) if res.y is not None else np.zeros((nb, lay.m))
+        if self._keep_problem:
+            self._last = (self._p_cache[(lay.d, nb)], a_now.copy(), q.ravel(), lo.ravel(), hi.ravel(), x.ravel(),
+                          y.ravel())
+        ok = self._usable(np.full(n, status), x[:n], a_now, nb, lay, lo[:n], hi[:n])
+        return ok, x[:n], y[:n], iters, run_t, status
+
+    def _solver(self, lay: _Layout, nb: int, q: FloatArray, lo: FloatArray, hi: FloatArray,
+                a_vals: FloatArray) -> tuple[osqp.OSQP, sp.csc_matrix]:
+        """The persistent solver of an nb-UAV block with these values (set up on first use only)."""
+        key = (lay.d, nb)
+        solver = self._solvers.get(key)
         a_now = self._a_blocks.get(key)
         if a_now is None:
             a_now = self._a_blocks[key] = lay.block_a(nb)
-        a_now.data = a_vals.ravel()
-        if self._keep_problem:
-            self._last = (self._p_cache[key], a_now.copy(), q.ravel(), lo.ravel(), hi.ravel(), x.ravel(), y.ravel())
-        usable = status in ("solved", "solved inaccurate", "maximum iterations reached")
-        ok = np.full(n, usable) & np.all(np.isfinite(x[:n]), axis=1)
-        if usable and status != "solved":
-            # An unconverged iterate is used only where its own rows nearly hold (checked on the
-            # residual of each UAV's block); the rest brake.
-            z = (a_now @ x.ravel()).reshape(nb, lay.m)[:n]
-            viol = np.maximum(lo[:n] - z, 0.0) + np.maximum(z - hi[:n], 0.0)
-            ok &= np.nan_to_num(viol, nan=np.inf).max(axis=1) < 0.05
-        return ok, x[:n], y[:n], iters, run_t, status
+        a_now.data = a_vals.ravel().copy()
+        if solver is None:
+            p_mat = sp.triu(sp.block_diag([self._p_one(lay)] * nb, format="csc"), format="csc")
+            solver = osqp.OSQP()
+            solver.setup(p_mat, q.ravel(), a_now, lo.ravel(), hi.ravel(), **self._settings)
+            self._solvers[key] = solver
+            self._p_cache[key] = p_mat
+            self.setup_count += 1
+        else:
+            solver.update(q=q.ravel(), l=lo.ravel(), u=hi.ravel(), Ax=a_vals.ravel())
+        return solver, a_now
+
+    @staticmethod
+    def _usable(status: Any, x: FloatArray, a_now: sp.csc_matrix, nb: int, lay: _Layout, lo: FloatArray,
+                hi: FloatArray) -> BoolArray:
+        """Which UAVs' parts of a solution to use: solved, or an unconverged iterate whose own
+        rows nearly hold (5 cm / 5 cm/s; checked per UAV block); the rest brake."""
+        status = np.asarray(status)
+        n = x.shape[0]
+        ok = np.isin(status, ("solved", "solved inaccurate", "maximum iterations reached"))
+        ok &= np.all(np.isfinite(x), axis=1)
+        loose = ok & (status != "solved")
+        if loose.any():
+            xx = np.zeros((nb, lay.nv))
+            xx[:n] = np.nan_to_num(x)
+            z = (a_now @ xx.ravel()).reshape(nb, lay.m)[:n]
+            viol = np.maximum(lo - z, 0.0) + np.maximum(z - hi, 0.0)
+            ok &= ~loose | (viol.max(axis=1) < 0.05)
+        return ok
+
+    def _solve_each(self, lay: _Layout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
+                    x0: FloatArray, y0: FloatArray) -> tuple[BoolArray, FloatArray, FloatArray, int, float, str]:
+        """One small QP per UAV on ONE persistent solver (every UAV's pattern is the same):
+        update + warm start + solve each, so an easy UAV stops after its own few iterations
+        instead of running as long as the hardest one of a block."""
+        n = q.shape[0]
+        x, y = np.full((n, lay.nv), np.nan), np.zeros((n, lay.m))
+        status = np.empty(n, dtype=object)
+        total_it, total_t = 0, 0.0
+        ok = np.zeros(n, dtype=bool)
+        for i in range(n):
+            solver, a_now = self._solver(lay, 1, q[i], lo[i], hi[i], a_vals[i])
+            solver.warm_start(x=x0[i], y=y0[i])
+            res = solver.solve(raise_error=False)
+            self.qp_count += 1
+            status[i] = str(res.info.status)
+            total_it += int(res.info.iter)
+            total_t += float(res.info.run_time)
+            self.iterations.append(int(res.info.iter))
+            self.qp_times_s.append((1, float(res.info.run_time)))
+            if res.x is not None:
+                x[i], y[i] = res.x, res.y
+            ok[i] = self._usable(status[i:i + 1], x[i:i + 1], a_now, 1, lay, lo[i:i + 1], hi[i:i + 1])[0]
+            if self._keep_problem:
+                self._last = (self._p_cache[(lay.d, 1)], a_now.copy(), q[i], lo[i], hi[i], x[i], y[i])
+        summary = "solved" if np.all(status == "solved") else ", ".join(sorted(set(status.tolist())))
+        return ok, x, y, total_it, total_t, summary
 
     _keep_problem = False  # tests set True to inspect problem()
 

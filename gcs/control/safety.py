@@ -158,9 +158,16 @@ class SafetyConfig:
     hysteresis_m: float = 0.2  # pairs get a row this much (in h) before they may bind, see _sticky
     slack_weight_linear: float = 1e3
     slack_weight_quadratic: float = 10.0
+    # 0: per-axis boxes (|a_x|, |a_y| <= a_max: up to sqrt(2) a_max diagonally). k >= 4: the
+    # horizontal |u| <= a_max and |v + u dt| <= v_max as NORMS, by an inscribed k-gon each (its
+    # vertices on the circle, one pointing along the nominal velocity), so no direction exceeds
+    # the limit; the vertical axis (3-D) keeps its box.
+    norm_polygon_sides: int = 0
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.norm_polygon_sides != 0 and self.norm_polygon_sides < 4:
+            raise ControlError("norm_polygon_sides must be 0 (boxes) or >= 4")
         if not (self.dt_s > 0 and np.isfinite(self.dt_s)):
             raise ControlError(f"dt_s must be > 0, got {self.dt_s}")
         if (self.gamma is not None and not 0.0 < self.gamma <= 1.0) or not 0.0 <= self.w_h <= 1.0:
@@ -172,6 +179,12 @@ class SafetyConfig:
         if self.slack_weight_linear <= 0 or self.slack_weight_quadratic <= 0:
             raise ControlError("slack weights must be > 0")
 
+
+
+def _clip_rows(vec: FloatArray, limit: FloatArray) -> FloatArray:
+    """Each row scaled down to norm <= limit (a solver-tolerance clean-up, never a big change)."""
+    norm = np.linalg.norm(vec, axis=1)
+    return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-12))[:, None]
 
 
 def braking_gamma(dt_s: float, a_max_mps2: FloatArray, v_max_mps: FloatArray, obstacle_speed_mps: float = 0.0) -> float:
@@ -373,14 +386,22 @@ class SafetyFilter:
             obstacle_rows(pos, vel, rad, obs, obs_pairs[:, 0], obs_pairs[:, 1], dt, gamma, cfg.w_h,
                           cfg.backoff_m),
         )
-        sol = self._solve_qp(rows, u_nom, lo, hi, n)
+        poly = self._polygon_rows(vel, u_nom, a_max, v_max) if cfg.norm_polygon_sides else None
+        if poly is not None:
+            # The horizontal box is replaced by the polygons (kept as a loose outer bound).
+            lo[:, :2], hi[:, :2] = -a_max[:, :2], a_max[:, :2]
+        sol = self._solve_qp(rows, u_nom, lo, hi, n, poly)
         if sol is not None and sol.solved:
             u = np.clip(sol.x[: n * d].reshape(n, d), lo, hi)
+            if poly is not None:
+                u[:, :2] = _clip_rows(u[:, :2], a_max[:, 0])
             slack = np.maximum(sol.x[n * d:], 0.0) * 0.5 * dt**2
             status, fallback = "solved", False
         else:
             # Brake: head for zero velocity as hard as a_max allows.
             u = np.clip(-vel / dt, -a_max, a_max)
+            if poly is not None:
+                u[:, :2] = _clip_rows(-vel[:, :2] / dt, a_max[:, 0])
             slack = np.full(rows.count, np.nan)
             status = f"brake_fallback (osqp: {sol.status if sol is not None else 'not run'})"
             fallback = True
@@ -408,7 +429,26 @@ class SafetyFilter:
             gamma=gamma,
         )
 
-    def _solve_qp(self, rows: CbfRows, u_nom: FloatArray, lo: FloatArray, hi: FloatArray, n: int) -> QpSolution | None:
+    def _polygon_rows(self, vel: FloatArray, u_nom: FloatArray, a_max: FloatArray,
+                      v_max: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(N, k, 2) outward face normals and (N, k) upper bounds on n^T u of both polygons,
+        stacked: first the acceleration k-gon, then the velocity one (n^T (v + u dt) <= face)."""
+        cfg, dt = self.config, self.config.dt_s
+        k = cfg.norm_polygon_sides
+        way = vel[:, :2] + dt * u_nom[:, :2]
+        heading = np.arctan2(way[:, 1], way[:, 0])
+        ang = heading[:, None] + (np.arange(k) + 0.5) * (2 * np.pi / k)
+        normals = np.stack([np.cos(ang), np.sin(ang)], axis=2)  # (N, k, 2)
+        face = np.cos(np.pi / k)
+        a_face = (a_max[:, 0] * face)[:, None]
+        v_along = np.einsum("nkd,nd->nk", normals, vel[:, :2])
+        # A UAV beyond the speed polygon may brake back at the rate the acceleration polygon allows.
+        v_bound = np.maximum((v_max[:, 0:1] * face - v_along) / dt, -0.98 * a_face)
+        return np.concatenate([normals, normals], axis=1), np.concatenate(
+            [np.broadcast_to(a_face, v_bound.shape), v_bound], axis=1)
+
+    def _solve_qp(self, rows: CbfRows, u_nom: FloatArray, lo: FloatArray, hi: FloatArray, n: int,
+                  poly: tuple[FloatArray, FloatArray] | None = None) -> QpSolution | None:
         cfg, d = self.config, self.dim
         nu, r = n * d, rows.count
         # Variables [u (N*d, agent-major), s (R)]; constraints [box on u; CBF rows; s >= 0].
@@ -426,8 +466,18 @@ class SafetyFilter:
         inf = np.inf
         lower = np.concatenate([lo.ravel(), rows.bound_mps2, np.zeros(r)])
         upper = np.concatenate([hi.ravel(), np.full(r, inf), np.full(r, inf)])
+        if poly is not None:
+            normals, bound = poly
+            k2 = normals.shape[1]
+            prow = nu + 2 * r + np.arange(n * k2).reshape(n, k2)
+            a_rows = np.concatenate([a_rows, np.repeat(prow[..., None], 2, 2).ravel()])
+            a_cols = np.concatenate([a_cols, np.broadcast_to((np.arange(n) * d)[:, None, None] + np.arange(2),
+                                                             (n, k2, 2)).ravel()])
+            a_vals = np.concatenate([a_vals, normals.ravel()])
+            lower = np.concatenate([lower, np.full(n * k2, -inf)])
+            upper = np.concatenate([upper, bound.ravel()])
         # The sparsity depends only on which UAVs each row touches (not on which obstacle it is).
-        key = ("cbf", n, d, rows.agent_i.tobytes(), rows.agent_j.tobytes())
+        key = ("cbf", n, d, rows.agent_i.tobytes(), rows.agent_j.tobytes(), poly is not None)
 
         def make_p() -> sp.csc_matrix:
             diag = np.concatenate([np.full(nu, 2.0), np.full(r, 2.0 * cfg.slack_weight_quadratic)])
