@@ -20,13 +20,34 @@ The acceleration methods stream p(t) = p0 + v0 t + u t^2/2, v(t) = v0 + u t, a =
 (p0, v0: the MPC plan's state, or the measured state for cbf_qp/apf/none); ORCA streams
 p(t) = p_measured + v_orca t with v = v_orca.
 
+Shared guidance and knowledge (the same for every method, so methods differ only in how they
+avoid): GuideField, a shortest-path field over the static map (Dijkstra, 0.5 m grid, cylinders
+grown by r + CTRL_MARGIN_M + 0.2 m cost 40x, see its docstring), gives each UAV its direction to
+the goal; a straight line to the goal would lead every local method into the dead ends of a dense
+field. Moving obstacles are reported with their current velocity plus their mirror images across
+the walls they head for (seen_moving): after a bounce an obstacle flies its image's straight line.
+
 Nominal law (none, cbf_qp, apf's attraction, ORCA's preferred velocity): v_des = min(V_MAX,
-sqrt(2 a d), d / 1 s) towards the goal; acceleration (v_des - v) / 0.4 s, norm-clipped to A_MAX.
-Baseline parameters: cbf_qp: braking-consistent gamma (safety.braking_gamma), pair margin
-CTRL_MARGIN_M; ORCA: neighbour distance 15 m, 10 neighbours, time horizon 2 s (agents) and 1 s
-(obstacles), radius R_UAV + CTRL_MARGIN_M, max speed V_MAX, preferred velocity = nominal plus a
-1e-3 m/s random perturbation (RVO2's own examples do this to break symmetric deadlocks); APF:
-influence distance 4 m (obstacles) and 2.5 m (UAVs), gain 3 m^3/s, repulsion capped at 2 V_MAX.
+sqrt(2 0.8 a d), d / 1 s) along the guide direction (d the path distance); acceleration
+(v_des - v) / 0.4 s, norm-clipped to A_MAX. Every method is held to |v| <= V_MAX and |a| <= A_MAX as
+NORMS (the MPC and cbf_qp by inscribed octagons, the others by clipping).
+Baseline parameters (tuned on seed-2 scenes, 8 scenes x 4 rounds, before any reported run):
+  cbf_qp: gamma 0.13 (CSR 0.91, CCR 0; braking_gamma's worst case 0.06 timed out 78 % of rounds,
+          0.08: CSR 0.69, 0.2: CSR 0.56 CCR 0.28, 0.3: CCR 0.63), pair margin CTRL_MARGIN_M, octagons;
+  ORCA:   neighbour distance 15 m, 10 neighbours, time horizon 3 s (agents) and 2.5 s (obstacles),
+          every agent and obstacle polygon grown by CTRL_MARGIN_M / 2 (pairs keep r + r' + margin as
+          for the others), max speed V_MAX, preferred velocity = nominal plus a 1e-3 m/s random
+          perturbation (RVO2's own examples do this to break symmetric deadlocks). Moving obstacles
+          (and images) are agents whose position and velocity are overwritten every step. Limitation:
+          ORCA assumes every agent takes half of each avoidance, so against a moving obstacle (which
+          never yields) a UAV only plans half the manoeuvre; pyrvo exposes no per-pair responsibility.
+  APF:    repulsion gain 100 and influence distance 0.8 m + closing^2 / (2 A_MAX) beyond the margin
+          (speed-dependent); sweep (base, gain) over (0.5-5 m, 3-300): best CSR 0.19 at (0.8, 100),
+          e.g. (1.5, 3) 0.06, (3, 3) 0.0. A potential field cannot out-brake obstacles as fast as the UAV.
+  dcbf_mpc_*: bench.mpc_config (horizon 15 x 0.2 s, 8 D-CBF slots, per-UAV QPs, tracking of the
+          guide's carrot); trigger tolerances 0.5 m / 1 m/s, plan renewed when half is used.
+  For sweeps, environment variables override these: CBF_GAMMA, APF_BASE, APF_GAIN and MPC_TUNE (a
+  JSON object of MpcConfig fields).
 
 Episode rules: a UAV within GOAL_TOL_M of its goal has arrived and is retired from the round
 (it lands: no longer flown, checked or avoided). A round is a success when all 5 UAVs arrive
@@ -469,35 +490,46 @@ class NoneMethod:
 
 
 class ApfMethod(NoneMethod):
-    influence_obs_m, influence_uav_m, gain = 4.0, 2.5, 3.0
+    """Artificial potential field on the shared nominal velocity. Repulsion from every object whose
+    clearance beyond CTRL_MARGIN_M is below a SPEED-DEPENDENT influence distance
+    rho0 = base_m + closing^2 / (2 a_max) (closing: the approach speed towards the object, its own
+    velocity included), magnitude gain (1/c - 1/rho0) / c^2 along the away direction, capped at
+    2 V_MAX; the sum is norm-clipped to V_MAX. base_m and gain were tuned on seed-2 scenes (a
+    sweep, see the module docstring)."""
+
+    base_m = float(os.environ.get("APF_BASE", 0.8))
+    gain = float(os.environ.get("APF_GAIN", 100.0))
 
     def command(self, w: World) -> Command:
-        r = self.uav["radius_m"]
+        r = self.uav["radius_m"] + CTRL_MARGIN_M
         v = nominal_velocity(w.pos, w.goal, self.uav, w.guide, w.uav_index)
         rep = np.zeros_like(v)
-        centres = [np.broadcast_to(w.static[None, :, :2], (w.pos.shape[0],) + w.static[:, :2].shape),
-                   w.moving_pos[w.round_of]]
-        radii = [w.static[:, 2], w.moving_r]
-        for c, rr in zip(centres, radii, strict=True):
-            if c.shape[1] == 0:
-                continue
-            diff = w.pos[:, None] - c
-            dist = np.linalg.norm(diff, axis=2)
-            rep += self._push(diff, dist - rr[None] - r, self.influence_obs_m)
         n = w.pos.shape[0]
+        s = w.static.shape[0]
+        centres = np.concatenate([np.broadcast_to(w.static[None, :, :2], (n, s, 2)), w.moving_pos[w.round_of]], 1)
+        c_vel = np.concatenate([np.zeros((n, s, 2)), w.moving_vel[w.round_of]], 1)
+        radii = np.concatenate([w.static[:, 2], w.moving_r])
+        if centres.shape[1]:
+            diff = w.pos[:, None] - centres
+            rep += self._push(diff, np.linalg.norm(diff, axis=2) - radii[None] - r, w.vel[:, None] - c_vel)
         grp = w.pos.reshape(-1, N_UAV, 2)
+        gvel = w.vel.reshape(-1, N_UAV, 2)
         act = w.active.reshape(-1, N_UAV)
         diff = grp[:, :, None] - grp[:, None, :]
         dist = np.linalg.norm(diff, axis=3)
-        clear = np.where(act[:, None, :] & ~np.eye(N_UAV, dtype=bool)[None], dist - 2 * r, np.inf)
-        rep += self._push(diff.reshape(n, N_UAV, 2), clear.reshape(n, N_UAV), self.influence_uav_m)
+        clear = np.where(act[:, None, :] & ~np.eye(N_UAV, dtype=bool)[None],
+                         dist - 2 * self.uav["radius_m"] - CTRL_MARGIN_M, np.inf)
+        rel = gvel[:, :, None] - gvel[:, None, :]
+        rep += self._push(diff.reshape(n, N_UAV, 2), clear.reshape(n, N_UAV), rel.reshape(n, N_UAV, 2))
         v_des = _clip_norm(v + _clip_norm(rep, 2 * self.uav["v_max_mps"]), self.uav["v_max_mps"])
         return Command("acc", w.pos, w.vel, accel_towards(v_des, w.vel, self.uav))
 
-    def _push(self, diff: np.ndarray, clear: np.ndarray, rho0: float) -> np.ndarray:
+    def _push(self, diff: np.ndarray, clear: np.ndarray, rel_vel: np.ndarray) -> np.ndarray:
+        unit = diff / np.maximum(np.linalg.norm(diff, axis=-1, keepdims=True), 1e-9)
+        closing = np.maximum(-np.einsum("nmd,nmd->nm", rel_vel, unit), 0.0)
+        rho0 = self.base_m + closing**2 / (2.0 * self.uav["a_max_mps2"])
         rho = np.maximum(clear, 0.05)
         mag = np.where(clear < rho0, self.gain * (1.0 / rho - 1.0 / rho0) / rho**2, 0.0)
-        unit = diff / np.maximum(np.linalg.norm(diff, axis=-1, keepdims=True), 1e-9)
         return (unit * mag[..., None]).sum(axis=1)
 
 
@@ -514,7 +546,7 @@ def _offset_obstacles(w: World, rounds: int, margin: float, dim: int = 2) -> Obs
 
 
 class CbfQpMethod(NoneMethod):
-    gamma: float | None = float(os.environ["CBF_GAMMA"]) if "CBF_GAMMA" in os.environ else None
+    gamma = float(os.environ.get("CBF_GAMMA", 0.13))
     def __init__(self, uav: dict, rounds: int, **_: Any) -> None:
         super().__init__(uav)
         self.rounds = rounds
@@ -578,7 +610,10 @@ class OrcaMethod(NoneMethod):
         super().__init__(uav)
         self.rng = np.random.default_rng(0)
         self.sims = []
-        rad = uav["radius_m"] + CTRL_MARGIN_M
+        # Every pair keeps r_a + r_b + CTRL_MARGIN_M like the other methods: ORCA adds both agents'
+        # radii, so each agent (and each obstacle polygon) carries half the margin.
+        half = 0.5 * CTRL_MARGIN_M
+        rad = uav["radius_m"] + half
         for _r in range(rounds):
             sim = pyrvo.RVOSimulator()
             sim.set_time_step(DT_S)
@@ -588,11 +623,11 @@ class OrcaMethod(NoneMethod):
                 sim.add_agent((0.0, 0.0))
             for mr in moving_r:
                 sim.add_agent((1e6, 1e6))
-                sim.set_agent_radius(sim.get_num_agents() - 1, float(mr) + CTRL_MARGIN_M)
+                sim.set_agent_radius(sim.get_num_agents() - 1, float(mr) + half)
                 sim.set_agent_max_speed(sim.get_num_agents() - 1, 2 * uav["v_max_mps"])
             ang = np.arange(12) * 2 * math.pi / 12
             for x, y, r in static:
-                big = r / math.cos(math.pi / 12)  # circumscribed: the polygon covers the cylinder
+                big = (r + half) / math.cos(math.pi / 12)  # circumscribed: covers the cylinder + half margin
                 sim.add_obstacle([(float(x + big * math.cos(a)), float(y + big * math.sin(a))) for a in ang])
             sim.process_obstacles()
             self.sims.append(sim)

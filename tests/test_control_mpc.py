@@ -186,3 +186,32 @@ def test_trigger_replans_when_an_unforeseen_obstacle_appears() -> None:
         if obs is not None:
             worst = min(worst, float(obstacle_h(pos, np.array([0.4]), popup, np.array([0]), np.array([0]))[0]))
     assert worst >= 0.0 and np.linalg.norm(pos[0] - goal[0]) < 0.3
+
+
+def test_per_uav_solves_equal_the_block_problem() -> None:
+    tight = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100000}
+    pos = np.array([[0.0, 0.0], [0.0, 5.0], [3.0, -6.0]])
+    vel = np.array([[1.0, 0.0], [0.5, -0.5], [0.0, 1.0]])
+    goal = np.array([[20.0, 0.0], [20.0, 6.0], [18.0, -4.0]])
+    out = []
+    for each in (False, True):
+        cfg = MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=each, osqp_settings=tight)
+        mpc = DcbfMpc(cfg)
+        res = mpc.solve(pos, vel, goal, 0.4, obstacles=OBSTACLE)
+        assert res.success
+        out.append(res.u_mps2)
+        assert mpc.setup_count == 1
+    assert np.allclose(out[0], out[1], atol=2e-3)
+
+
+def test_priority_waves_plan_the_higher_index_against_the_fresh_plan() -> None:
+    # Head-on on one line: both fire at t = 0 (no plan); UAV 1 must wait for UAV 0's plan.
+    ctl = EventTriggeredMpc(CFG, 2, EventTrigger(dt_s=CFG.dt_s, pair_margin_m=CFG.pair_margin_m))
+    pos = np.array([[0.0, 0.0], [12.0, 0.05]])
+    goal = np.array([[12.0, 0.0], [0.0, 0.0]])
+    out = ctl.step(pos, np.array([[3.0, 0.0], [-3.0, 0.0]]), goal, 0.4)
+    assert out.fired.all() and len(out.results) >= 2
+    assert out.results[0].u_mps2.shape[0] == 1  # wave 1: UAV 0 alone
+    plans = ctl._published(pos, np.zeros((2, 2)))
+    gap = np.linalg.norm(plans[0] - plans[1], axis=1).min() - 0.8 - CFG.pair_margin_m
+    assert gap >= -0.05  # the fresh plans do not conflict

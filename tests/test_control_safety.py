@@ -316,3 +316,24 @@ def test_next_h_is_the_true_nonlinear_value() -> None:
     assert h1[0] == pytest.approx(np.linalg.norm(p0 - pos[1]))
     # The linear row under-estimates it (conservative).
     assert rows.normal[0] @ (u[0] - u[1]) * 0.02 + (rows.h_pred_m[0]) <= h1[0] + 1e-12
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_norm_polygon_limits_hold_as_norms_and_rows_still_hold(seed: int) -> None:
+    rng = np.random.default_rng(40 + seed)
+    n, dt = 12, 0.2
+    pos = rng.uniform(-6, 6, (n, 2))
+    vel = rng.uniform(-3, 3, (n, 2))
+    u_nom = rng.uniform(-6, 6, (n, 2))  # asks for more than the limit in every direction
+    cfg = SafetyConfig(dt_s=dt, a_max_mps2=3.0, v_max_mps=5.0, gamma=0.2, norm_polygon_sides=8)
+    res = SafetyFilter(cfg, dim=2).solve(pos, vel, u_nom, 0.3)
+    assert res.success
+    assert np.linalg.norm(res.u_mps2, axis=1).max() <= 3.0 + 1e-6  # a norm, not per axis (4.24 diagonal)
+    assert np.linalg.norm(vel + dt * res.u_mps2, axis=1).max() <= 5.0 + 1e-3
+    assert res.all_satisfied or np.any(res.slack_used)
+    # The box version lets the diagonal through: the polygon is what makes the difference.
+    box = SafetyFilter(SafetyConfig(dt_s=dt, a_max_mps2=3.0, v_max_mps=5.0, gamma=0.2), dim=2).solve(
+        pos, vel, u_nom, 0.3)
+    assert np.linalg.norm(box.u_mps2, axis=1).max() > 3.0 + 0.1
+    with pytest.raises(ControlError):
+        SafetyConfig(dt_s=dt, a_max_mps2=3.0, v_max_mps=5.0, norm_polygon_sides=3)
