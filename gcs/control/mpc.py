@@ -28,10 +28,15 @@ Why this shape (measured, see bench/bench_avoidance.py):
   * One shared slack s_k per UAV and step keeps every QP feasible; its weights make it an exact
     penalty (s = 0 whenever the rows can be met), so plans only enter the margin when nothing
     else is possible, and the result reports how far (min_h_m).
+  * per_uav_solves: the same QPs solved one UAV at a time on ONE persistent solver (update + warm
+    start + solve; every UAV's pattern is identical): each stops after its own iterations instead of
+    running as long as the hardest UAV of a block (benchmark: 1.3 vs 2.4 ms of OSQP per UAV plan).
 The signed distance to a disc / capped cylinder / other UAV is convex, so the linearised rows are
-inner approximations: the TRUE h of the returned plan is at least the linear one. A second SQP
-iteration (re-linearised at the first plan) runs only for UAVs whose plan moved more than
-sqp_tol_m from the guess (where the linearisation was loose).
+inner approximations: the TRUE h of the returned plan is at least the linear one. Where the guess
+runs INTO an object, the row is the half-plane facing the UAV instead (_face_the_uav). A second
+SQP iteration (re-linearised at the first plan) runs only for UAVs whose plan moved more than
+sqp_tol_m from the guess or needed slack; a plan still needing slack is re-tried from three other
+guesses (brake, swerve left, swerve right) and the least-slack plan is kept.
 
 h_ref,kj = max(h_j(xbar_k), min(0, h_j(x_0)) (1 - gamma)^k): with a safe current state h_ref >= 0,
 so an accepted plan without slack has h >= 0 at every step; from an unsafe state it must recover
@@ -310,6 +315,7 @@ class DcbfMpc:
         self.qp_count = 0  # OSQP solves
         self.setup_count = 0  # OSQP setups (one per batch bucket and dimension)
         self.iterations: list[int] = []  # OSQP iterations of every QP (a diagnostic)
+        self._obs_cache: tuple[Obstacles, tuple[float, float, float], list[Obstacles]] | None = None
         self.retries = 0  # UAV plans re-tried from other guesses because they needed slack
         self.retries_improved = 0
         self.qp_times_s: list[tuple[int, float]] = []  # (UAVs in the QP, OSQP run time)
@@ -401,7 +407,12 @@ class DcbfMpc:
             guess = np.array(np.broadcast_to(guess_pos_m, (n, hor + 1, d)), dtype=float)
             guess[:, 0] = pos
         self.solve_count += 1
-        obs_at = [obs.predicted(k * cfg.dt_s) for k in range(hor + 1)]
+        stamp = (float(obs.pos_m.sum()), float(obs.vel_mps.sum()), float(obs.radius_m.sum()))
+        if self._obs_cache is not None and self._obs_cache[0] is obs and self._obs_cache[1] == stamp:
+            obs_at = self._obs_cache[2]  # the same obstacles as the last solve (another wave)
+        else:
+            obs_at = [obs.predicted(k * cfg.dt_s) for k in range(hor + 1)]
+            self._obs_cache = (obs, stamp, obs_at)
         slot_obs, slot_trf, active = self._select(pos, vel, rad, guess, obs_at, trf)
         lay = self._layout(d)
         # Warm start: the guess plan (inputs, their rollout), omega 1, no slack; duals if given.
