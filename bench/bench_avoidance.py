@@ -851,7 +851,7 @@ def summarise(methods: list[str], results: list[dict]) -> dict[str, dict]:
         flown = sum(r["flown_s"] for r in rs)
         summary[name] = {
             "csr": round(float(succ.mean()), 4), "ccr": round(float(crash.mean()), 4),
-            "timeout_rate": round(1.0 - float(succ.mean()) - float(crash.mean()), 4),
+            "timeout_rate": round(float((~succ.astype(bool) & ~crash.astype(bool)).mean()), 4),  # counted: no -0.0
             "mean_time_s": round(float(np.nanmean(times)), 3) if succ.any() else None,
             "min_separation_m": round(float(min(min(r["min_clear_m"]) for r in rs)), 3),
             "median_round_min_separation_m": round(float(np.median(np.concatenate([r["min_clear_m"] for r in rs]))), 3),
