@@ -417,9 +417,7 @@ class Service:
 
     async def resume(self, mission_id: int, who: Principal, submitted_at: float) -> dict:
         with self.sessions() as s:
-            m = s.get(Mission, mission_id)
-            if m is None:
-                raise ServiceError(404, f"no mission {mission_id}")
+            m = _mission_or_404(s, mission_id)
             if m.status != "interrupted":
                 raise ServiceError(409, f"mission {mission_id} is {m.status}; only an interrupted mission resumes")
             plan = MissionPlan.from_dict(m.plan)
@@ -439,9 +437,7 @@ class Service:
 
     def mission_dict(self, mission_id: int) -> dict:
         with self.sessions() as s:
-            m = s.get(Mission, mission_id)
-            if m is None:
-                raise ServiceError(404, f"no mission {mission_id}")
+            m = _mission_or_404(s, mission_id)
             return _mission_json(m, m.sample_count or 0)
 
     def list_missions(self, status: str | None, kind: str | None, limit: int, offset: int) -> list[dict]:
@@ -473,17 +469,13 @@ class Service:
 
     def plan(self, mission_id: int) -> MissionPlan:
         with self.sessions() as s:
-            m = s.get(Mission, mission_id)
-            if m is None:
-                raise ServiceError(404, f"no mission {mission_id}")
+            m = _mission_or_404(s, mission_id)
             return MissionPlan.from_dict(m.plan)
 
     async def dust_comparison(self, before_id: int, after_id: int) -> Evaluation:
         with self.sessions() as s:
             for mid, phase in ((before_id, "before"), (after_id, "after")):
-                m = s.get(Mission, mid)
-                if m is None:
-                    raise ServiceError(404, f"no mission {mid}")
+                m = _mission_or_404(s, mid)
                 if m.kind != "dust_monitoring" or m.spec.get("phase") != phase:
                     raise ServiceError(422, f"mission {mid} is not a '{phase}' dust survey")
                 if m.status != "done":
@@ -575,6 +567,13 @@ class Service:
         for s in ids:
             self.formations[s] = task
         return {s: {"ok": True, "error": None} for s in ids}
+
+
+def _mission_or_404(s: Session, mission_id: int) -> Mission:
+    m = s.get(Mission, mission_id)
+    if m is None:
+        raise ServiceError(404, f"no mission {mission_id}")
+    return m
 
 
 GEOMETRY_FIELDS = ("area", "route", "sites")
