@@ -206,7 +206,10 @@ def test_mission_upload_retries_after_silence(gcs_and_sim):
     again = gcs.recv("MISSION_REQUEST_INT", 2)
     waited = time.monotonic() - t0
     assert first.seq == again.seq == 0
-    assert 0.4 <= waited <= 0.8  # the mission service re-requests after 0.5 s
+    # The service re-requests after 0.5 s of *vehicle* time (exact timing: test_autopilot_logic).
+    # Over the wire, a sim catching up after a CPU stall can compress that in wall time, so only
+    # check that it is the silence timer (not an immediate duplicate) and that it is not lost.
+    assert 0.1 <= waited <= 2.0
 
 
 def test_message_interval_changes_the_rate(gcs_and_sim):
