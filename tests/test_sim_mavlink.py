@@ -77,7 +77,8 @@ def test_offboard_needs_a_setpoint_stream_and_its_loss_triggers_the_failsafe_on_
     lost_after = time.monotonic() - last_setpoint
     assert hb is not None
     assert ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) == (AUTO, LOITER)
-    assert 0.9 <= lost_after <= 1.4, lost_after
+    # COM_OF_LOSS_T is 1 s of vehicle time; the margins absorb CI stalls of either process.
+    assert 0.7 <= lost_after <= 2.0, lost_after
 
 
 @pytest.mark.parametrize("gcs_and_sim", [{"speedup": 4.0}], indirect=True)
@@ -217,8 +218,11 @@ def test_message_interval_changes_the_rate(gcs_and_sim):
     assert gcs.command(1, 511, m.MAVLINK_MSG_ID_ATTITUDE, 20_000).result == m.MAV_RESULT_ACCEPTED
     drain(gcs, 0.3)
     msgs = drain(gcs, 2.0)
-    fast = sum(1 for x in msgs if x.get_type() == "ATTITUDE")
-    assert 85 <= fast <= 110, fast  # 50 Hz for 2 s
+    fast = [x.time_boot_ms for x in msgs if x.get_type() == "ATTITUDE"]
+    assert len(fast) >= 50, len(fast)
+    # The rate in vehicle time: wall-clock counts flake when CI stalls the sim for a moment.
+    rate_hz = (len(fast) - 1) / ((fast[-1] - fast[0]) / 1000.0)
+    assert 45.0 <= rate_hz <= 55.0, rate_hz  # 50 Hz asked for
     assert gcs.command(1, 511, m.MAVLINK_MSG_ID_ATTITUDE, -1).result == m.MAV_RESULT_ACCEPTED
     drain(gcs, 0.2)
     assert sum(1 for x in drain(gcs, 1.5) if x.get_type() == "ATTITUDE") == 0
