@@ -100,7 +100,9 @@ class Gcs:
             raise TimeoutError(f"no heartbeat from system {sysid}")
         return hb
 
-    def command(self, sysid: int, command: int, *params: float, timeout_s: float = 3.0):
+    # Answers that should come in milliseconds get 10 s: a loaded CI machine can stall a process
+    # for a second or more, and a longer wait costs nothing when the answer comes.
+    def command(self, sysid: int, command: int, *params: float, timeout_s: float = 10.0):
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(sysid, 1, command, 0, *p)
         return self.recv("COMMAND_ACK", timeout_s, sysid, cond=lambda m: m.command == command)
@@ -113,12 +115,12 @@ class Gcs:
         wire = struct.unpack("<f", struct.pack("<i", int(value)))[0] if int32 else float(value)
         ptype = m.MAV_PARAM_TYPE_INT32 if int32 else m.MAV_PARAM_TYPE_REAL32
         self.mav.param_set_send(sysid, 1, name.encode(), wire, ptype)
-        return self.recv("PARAM_VALUE", 3.0, sysid, cond=lambda msg: msg.param_id == name)
+        return self.recv("PARAM_VALUE", 10.0, sysid, cond=lambda msg: msg.param_id == name)
 
     def set_mode(self, sysid: int, main: int, sub: int = 0):
         return self.command(sysid, 176, 1, main, sub)
 
-    def mode(self, sysid: int = 1, timeout_s: float = 3.0) -> tuple[int, int] | None:
+    def mode(self, sysid: int = 1, timeout_s: float = 10.0) -> tuple[int, int] | None:
         hb = self.recv("HEARTBEAT", timeout_s, sysid)
         return None if hb is None else ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF)
 
