@@ -12,6 +12,12 @@ disturbance and wind are the caller's business (benchmarks check collisions them
 Same setpoints give the same states as `Fleet` (tests/test_batch_plant.py shows it to 1e-9 m).
 `physics_hz` may be set below Fleet's 250 Hz floor for speed; that test also bounds the
 trajectory difference it causes.
+
+Two backends compute the same thing: "numpy" calls `CascadedController.compute` and
+`QuadrotorDynamics.rk4_step` (the reference, hundreds of small array calls per physics step) and
+"numba" (the default) runs autopilot_sim.batch_kernel, a compiled transcription of both that
+advances every vehicle through a whole frame in one call, on the same state and controller
+arrays, so `keep()` and switching between `step()` and `run_frame()` work for both.
 """
 
 from __future__ import annotations
@@ -31,7 +37,9 @@ class BatchPlant:
     """N independent quadrotors flying offboard setpoints given in world NED metres."""
 
     def __init__(self, n: int, airframe: Airframe | None = None, params: Mapping[str, float] | None = None,
-                 physics_hz: float = 250.0, frame_hz: float = 50.0) -> None:
+                 physics_hz: float = 250.0, frame_hz: float = 50.0, backend: str = "numba") -> None:
+        if backend not in BACKENDS:
+            raise SimError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         if n < 1:
             raise SimError(f"a batch plant needs at least one vehicle, got {n}")
         if not (physics_hz > 0 and frame_hz > 0 and physics_hz >= frame_hz):
@@ -52,6 +60,15 @@ class BatchPlant:
         self.accel_ned_mps2 = np.zeros((n, 3))
         self.time_s = 0.0
         self._step_count = 0
+        self.backend = backend
+        self._kernel = None
+        if backend == "numba":
+            # Imported here: numba's import and the kernel's (cached) compilation cost only its users.
+            from . import batch_kernel
+
+            self._kernel = batch_kernel
+            self._constants = batch_kernel.kernel_constants(self.airframe)
+            self._mixers = (np.ascontiguousarray(self.dynamics.mixer), np.ascontiguousarray(self.controller.mixer_inv))
 
     def start_airborne(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None,
                        yaw_rad: np.ndarray | None = None) -> None:
@@ -100,6 +117,9 @@ class BatchPlant:
 
     def step(self) -> None:
         """One physics step; the position loop runs at frame starts, as in Fleet.step."""
+        if self._kernel is not None:
+            self._advance(1)
+            return
         frame_start = self._step_count % self.steps_per_frame == 0
         thrust_cmd = self.controller.compute(self.state, self.setpoints, self.gains, self.dt_s, outer=frame_start)
         self.accel_ned_mps2 = self.dynamics.rk4_step(self.state, thrust_cmd, self.dt_s, 0.0, 0.0)
@@ -108,5 +128,48 @@ class BatchPlant:
 
     def run_frame(self) -> None:
         """The physics steps of one frame (setpoints held)."""
+        if self._kernel is not None:
+            self._advance(self.steps_per_frame)
+            return
         for _ in range(self.steps_per_frame):
             self.step()
+
+    def _advance(self, steps: int) -> None:
+        """`steps` physics steps in one kernel call, the position loop where the numpy path runs it."""
+        kernel, ctl, st = self._kernel, self.controller, self.state
+        if self.setpoints.motors.dtype != np.int8 or self.gains.rate_bandwidth.shape != (3,):
+            raise SimError("the numba backend needs int8 motor codes and one (3,) rate_bandwidth for all vehicles")
+        outer_at = (self._step_count + np.arange(steps)) % self.steps_per_frame == 0
+        if ctl._vel_des is None:  # compute() runs its position loop when it has none yet
+            outer_at[0] = True
+            for name in ("_vel_des", "_acc_sp", "_kp", "_ki"):
+                setattr(ctl, name, np.zeros((self.count, 3)))
+            ctl._yawrate_sp = np.zeros(self.count)
+        # The numpy path leaves new state arrays after every step, so a caller's reference to an
+        # old one is a snapshot; copying before updating in place keeps that.
+        for name in kernel.STATE_FIELDS:
+            setattr(st, name, np.array(getattr(st, name), dtype=float, order="C"))
+        self.accel_ned_mps2 = np.empty((self.count, 3))
+        kernel.advance_plant(outer_at, self.dt_s, *(getattr(st, f) for f in kernel.STATE_FIELDS), self.accel_ned_mps2,
+                             *_contiguous(ctl, kernel.CONTROLLER_FIELDS),
+                             *_contiguous(self.setpoints, kernel.SETPOINT_FIELDS),
+                             *_contiguous(self.gains, kernel.GAIN_FIELDS), *self._mixers, self._constants)
+        for _ in range(steps):  # the same float sum as the numpy path's one addition per step
+            self.time_s += self.dt_s
+        self._step_count += steps
+
+
+BACKENDS = ("numba", "numpy")
+
+
+def _contiguous(obj: object, names: tuple[str, ...]) -> list[np.ndarray]:
+    """obj's arrays by name, each made C-contiguous in place if it is not (the kernel writes into
+    them and is compiled for contiguous layouts; bool and int8 arrays keep their dtype)."""
+    out = []
+    for name in names:
+        arr = getattr(obj, name)
+        if not (isinstance(arr, np.ndarray) and arr.flags.c_contiguous):
+            arr = np.ascontiguousarray(arr)
+            setattr(obj, name, arr)
+        out.append(arr)
+    return out

@@ -98,3 +98,106 @@ def test_keep_drops_vehicles_without_disturbing_the_others() -> None:
         one.set_targets(np.zeros((3, 3)))
     with pytest.raises(SimError):
         BatchPlant(0)
+
+
+def _varied_targets(t: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per vehicle a different mix of commanded and NaN ('not commanded') setpoints."""
+    pos, vel, acc = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+    yaw = np.full(n, np.nan)
+    base = np.column_stack([4.0 * np.arange(n), np.zeros(n), np.full(n, -10.0)])
+    pos[0] = base[0] + ([8.0, -3.0, -2.0] if t > 0.3 else 0.0)  # position only, a step
+    vel[1] = [2.0 * np.sin(t), 1.5, -0.5 * np.cos(2 * t)]  # velocity only
+    w = 0.9
+    pos[2] = base[2] + [3 * np.sin(w * t), 3 * np.cos(w * t), 0.5 * np.sin(t)]  # pos + vel + acc
+    vel[2] = [3 * w * np.cos(w * t), -3 * w * np.sin(w * t), 0.5 * np.cos(t)]
+    acc[2] = [-3 * w * w * np.sin(w * t), -3 * w * w * np.cos(w * t), -0.5 * np.sin(t)]
+    pos[3, [0, 2]] = base[3, [0, 2]] + [5.0, 1.0]  # x and z commanded, y not; y velocity, x acc
+    vel[3, 1] = 1.0
+    acc[3, 0] = 0.5
+    pos[4, 2] = -12.0  # altitude only, horizontal velocity
+    vel[4, :2] = [1.0, -1.0] if t < 1.5 else [0.0, 0.0]
+    pos[5, :2] = base[5, :2] + [-6.0, 6.0]  # far target: braking profile and speed caps; z velocity
+    vel[5, 2] = -1.0 if t < 1.0 else 0.5
+    pos[6] = base[6] + [2.0, 2.0, 0.0]
+    pos[7] = base[7] + [0.0, 4.0 * t, 0.0]
+    vel[7] = [0.0, 4.0, 0.0]
+    yaw[0] = 1.2 if t > 0.5 else np.nan  # yaw set, then held
+    yaw[2] = 3.1 if t < 1.0 else -3.1  # across the +-pi wrap
+    yaw[5] = -2.0
+    return pos, vel, acc, yaw
+
+
+def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> list[np.ndarray]:
+    """3 s of varied setpoints for 8 vehicles, with every path BatchPlant has: run_frame, single
+    step() calls (also across a frame boundary), keep() midway, a controller reset, a yaw rate,
+    idle and stopped motors and an attitude-mode interval. Returns the states after every frame."""
+    from autopilot_sim.controller import MOTORS_FLYING, MOTORS_IDLE, MOTORS_OFF
+
+    n = 8
+    plant = BatchPlant(n, physics_hz=physics_hz, frame_hz=50.0, backend=backend)
+    if tweak_kernel:
+        from autopilot_sim.batch_kernel import C_SETTLE
+
+        plant._constants[C_SETTLE] *= 1.01
+    start = np.column_stack([4.0 * np.arange(n), np.zeros(n), np.full(n, -10.0)])
+    plant.start_airborne(start, yaw_rad=np.linspace(-3.0, 3.0, n))
+    ids = np.arange(n)  # plant row -> original vehicle
+    out = []
+    for f in range(150):
+        t = f * plant.frame_dt_s
+        pos, vel, acc, yaw = _varied_targets(t, n)
+        plant.set_targets(pos[ids], vel[ids], acc[ids], yaw[ids])
+        sp = plant.setpoints
+        sp.yawrate_radps[:] = np.where(ids == 6, 0.8, np.nan)
+        sp.motors[:] = np.where((ids == 4) & (40 <= f < 50), MOTORS_IDLE, MOTORS_FLYING)
+        sp.motors[(ids == 6) & (20 <= f < 25)] = MOTORS_OFF
+        in_attitude = (ids == 7) & (60 <= f < 75)
+        sp.attitude_mode[:] = in_attitude
+        sp.attitude_quat[in_attitude] = [np.cos(0.1), np.sin(0.1), 0.0, 0.0]  # 11.5 deg roll
+        sp.attitude_thrust[in_attitude] = 0.55
+        if f == 50:
+            plant.controller.reset(int(np.flatnonzero(ids == 4)[0]))
+        if f == 70:
+            keep = ~np.isin(ids, [1, 5])
+            plant.keep(keep)
+            ids = ids[keep]
+        if f % 10 == 3:  # a frame in single steps
+            for _ in range(plant.steps_per_frame):
+                plant.step()
+        elif f % 10 == 6:  # half a step now, the rest (crossing the next frame start) after
+            plant.step()
+        else:
+            plant.run_frame()
+        st = plant.state
+        out.append(np.hstack([st.pos_ned_m, st.vel_ned_mps, st.quat_wxyz, plant.controller.yaw_hold[:, None]]))
+    return out
+
+
+@pytest.mark.parametrize("physics_hz", [100.0, 250.0])
+def test_numba_backend_equals_the_numpy_backend(physics_hz: float) -> None:
+    ref, fast = _fly_varied("numpy", physics_hz), _fly_varied("numba", physics_hz)
+    worst_pos = max(float(np.abs(a[:, 0:3] - b[:, 0:3]).max()) for a, b in zip(ref, fast, strict=True))
+    worst_vel = max(float(np.abs(a[:, 3:6] - b[:, 3:6]).max()) for a, b in zip(ref, fast, strict=True))
+    worst_att = max(float(np.abs(a[:, 6:] - b[:, 6:]).max()) for a, b in zip(ref, fast, strict=True))
+    assert ref[-1].shape[0] == 6  # keep() dropped two
+    assert worst_pos <= 1e-9 and worst_vel <= 1e-9 and worst_att <= 1e-9
+    # The comparison is sensitive: the flights are not trivial and a 1 % change of one constant
+    # in the kernel shows up far above the tolerance.
+    assert np.abs(ref[-1][0, 0:3] - ref[0][0, 0:3]).max() > 5.0  # vehicle 0's 8 m step
+    tweaked = _fly_varied("numba", physics_hz, tweak_kernel=True)
+    assert max(float(np.abs(a[:, 0:3] - b[:, 0:3]).max()) for a, b in zip(ref, tweaked, strict=True)) > 1e-4
+
+
+def test_numba_backend_keeps_the_numpy_paths_array_semantics() -> None:
+    plant = BatchPlant(2, physics_hz=100.0)
+    plant.start_airborne(START[:2])
+    before = plant.state.pos_ned_m
+    snapshot = before.copy()
+    plant.set_targets(START[:2] + 3.0)
+    plant.run_frame()
+    assert np.array_equal(before, snapshot)  # a reference kept by a caller is not overwritten
+    assert not np.array_equal(plant.state.pos_ned_m, snapshot)
+    assert plant.accel_ned_mps2.shape == (2, 3) and np.isfinite(plant.accel_ned_mps2).all()
+    assert plant.time_s == pytest.approx(plant.frame_dt_s)
+    with pytest.raises(SimError, match="backend"):
+        BatchPlant(2, backend="cuda")
