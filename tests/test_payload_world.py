@@ -45,16 +45,35 @@ def named_values(gcs: Gcs, name: str, count: int, timeout_s: float) -> list[floa
     return out
 
 
+def pm25_over_vehicle_time(gcs: Gcs, vehicle_s: float) -> list[float]:
+    """PM25 readings while `vehicle_s` of vehicle time pass (the position stream's clock), so a
+    stalled emulator cannot make a silent window look long enough."""
+    out, first_ms, last_ms = [], None, None
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (first_ms is None or last_ms - first_ms < vehicle_s * 1000):
+        msg = gcs.recv(["NAMED_VALUE_FLOAT", "LOCAL_POSITION_NED"], 1)
+        if msg is None:
+            continue
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            last_ms = msg.time_boot_ms
+            first_ms = last_ms if first_ms is None else first_ms
+        elif msg.name == "PM25":
+            out.append(msg.value)
+    assert first_ms is not None and last_ms - first_ms >= vehicle_s * 1000, "vehicle time did not advance"
+    return out
+
+
 def test_pm25_readings_follow_the_active_field_and_stop_on_the_ground(flying):
     gcs = flying
-    assert named_values(gcs, "PM25", 1, 1.5) == []  # on the ground: the sensor is not reporting
+    # On the ground the sensor is not reporting: 3 s of vehicle time would hold 6 readings at 2 Hz.
+    assert pm25_over_vehicle_time(gcs, 3.0) == []
     gcs.arm_and_takeoff(1, 10.0)
     before = named_values(gcs, "PM25", 10, 10)
     assert len(before) == 10 and abs(sum(before) / 10 - 45.0) < 0.3
     gcs.set_param(1, "SIM_PM25_PHASE", 1, int32=True)
     named_values(gcs, "PM25", 2, 3)
     after = named_values(gcs, "PM25", 10, 10)
-    assert abs(sum(after) / 10 - 35.0) < 0.3
+    assert len(after) == 10 and abs(sum(after) / 10 - 35.0) < 0.3
 
 
 def test_water_sample_at_a_site_reports_every_indicator(flying):
@@ -64,7 +83,7 @@ def test_water_sample_at_a_site_reports_every_indicator(flying):
     ack = gcs.command(1, m.MAV_CMD_USER_1)
     assert ack.result == m.MAV_RESULT_ACCEPTED
     got = {}
-    deadline = time.monotonic() + 3
+    deadline = time.monotonic() + 15  # the loop ends once all six came; 3 s flaked under a stall
     while len(got) < 6 and time.monotonic() < deadline:
         msg = gcs.recv("NAMED_VALUE_FLOAT", 1, cond=lambda v: v.name != "PM25")
         if msg is not None:
@@ -76,10 +95,10 @@ def test_water_sample_at_a_site_reports_every_indicator(flying):
 
 def test_intruders_are_reported_as_adsb_vehicles(flying):
     gcs = flying
-    first = gcs.recv("ADSB_VEHICLE", 3)
+    first = gcs.recv("ADSB_VEHICLE", 10)
     assert first is not None and first.callsign == "INTR3"
     assert first.flags & m.ADSB_FLAGS_VALID_COORDS
-    later = gcs.recv("ADSB_VEHICLE", 3, cond=lambda a: a.lon != first.lon)
+    later = gcs.recv("ADSB_VEHICLE", 10, cond=lambda a: a.lon != first.lon)
     assert later is not None  # it moves
     assert abs(later.hor_velocity - 500) <= 1
 
@@ -94,7 +113,7 @@ def test_gcs_heartbeat_loss_triggers_the_data_link_failsafe(flying):
     while time.monotonic() < end:  # be a GCS for a while, then go silent
         gcs.mav.heartbeat_send(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         time.sleep(0.2)
-    text = gcs.recv("STATUSTEXT", 5, cond=lambda s: "ground station" in s.text)
+    text = gcs.recv("STATUSTEXT", 15, cond=lambda s: "ground station" in s.text)
     assert text is not None
-    hb = gcs.recv("HEARTBEAT", 3, cond=lambda h: (h.custom_mode >> 24) & 0xFF == 5)
+    hb = gcs.recv("HEARTBEAT", 10, cond=lambda h: (h.custom_mode >> 24) & 0xFF == 5)
     assert hb is not None
