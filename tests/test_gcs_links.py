@@ -13,24 +13,38 @@ from pymavlink.dialects.v20 import common as m
 from gcs.errors import GcsError
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
+from gcs.links import MavlinkLink
 from gcs.obstacle_map import load_geojson
 
 KEY = bytes(range(32))
 
 
-def _vehicle_heartbeats(port: int, sysid: int, key: bytes | None, count: int = 5) -> None:
+def _vehicle_heartbeats(port: int, sysid: int, key: bytes | None, count: int = 5) -> int:
+    """Send `count` heartbeats as system `sysid`; returns the bytes sent."""
     mav = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True
         mav.signing.timestamp = 1
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
     try:
         for _ in range(count):
             hb = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 1, 0, 3, 3)
-            s.sendto(hb.pack(mav), ("127.0.0.1", port))
+            sent += s.sendto(hb.pack(mav), ("127.0.0.1", port))
     finally:
         s.close()
+    return sent
+
+
+async def _until_link_read(link: MavlinkLink, total_bytes: int, timeout_s: float = 10.0) -> None:
+    """Wait until the link has taken in `total_bytes`: a sleep of a fixed length is not enough when
+    the machine stalls this process (asyncio reads one datagram per loop turn)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while link.bytes_in < total_bytes:
+        assert loop.time() < deadline, f"link read {link.bytes_in} of {total_bytes} bytes"
+        await asyncio.sleep(0.01)
 
 
 async def _signed_session():
@@ -39,13 +53,13 @@ async def _signed_session():
     seen = []
     unsubscribe = gcs.subscribe(lambda sysid, msg: seen.append((sysid, msg.get_type())))
     try:
-        _vehicle_heartbeats(link.local_port, 7, KEY)  # signed with our key: accepted
-        _vehicle_heartbeats(link.local_port, 8, None)  # unsigned: refused
-        _vehicle_heartbeats(link.local_port, 9, bytes(32))  # another key: refused
-        await asyncio.sleep(0.3)
+        sent = _vehicle_heartbeats(link.local_port, 7, KEY)  # signed with our key: accepted
+        sent += _vehicle_heartbeats(link.local_port, 8, None)  # unsigned: refused
+        sent += _vehicle_heartbeats(link.local_port, 9, bytes(32))  # another key: refused
+        await _until_link_read(link, sent)
         unsubscribe()
-        _vehicle_heartbeats(link.local_port, 7, KEY, 1)
-        await asyncio.sleep(0.1)
+        sent += _vehicle_heartbeats(link.local_port, 7, KEY, 1)
+        await _until_link_read(link, sent)  # read, but after the unsubscribe
         snaps = gcs.telemetry(rate_hz=50)
         first = await snaps.__anext__()
         await snaps.aclose()
