@@ -32,7 +32,9 @@ def test_short_run_on_its_own_stack(capsys):
     assert result["errors"] == 0, result["error_kinds"]
     assert result["requests"] >= 150  # 5 s at 30 req/s, plus the submission and its polls
     assert result["reads"] == 150 and result["submissions"] == 1
-    assert 20 < result["rps"] <= 31  # open loop: close to the offered rate on a lightly loaded service
+    # Open loop: read i is due at t0 + i/rps, so the achieved rate can never beat the offered one.
+    # How close it gets is speed, which load decides (that belongs in bench/, not in a test).
+    assert 0 < result["rps"] <= 31
     assert 0 < result["p50_ms"] <= result["p99_ms"]
     setpoint = result["submit_to_first_setpoint_ms"]
     assert isinstance(setpoint, float) and math.isfinite(setpoint) and setpoint > 0
