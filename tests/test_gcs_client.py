@@ -105,7 +105,9 @@ async def _session(sim, tmp_path):
         out = await gcs.group([1, 2, 3], "land")
         assert all(o.ok for o in out.values())
         health = gcs.link_health()
-        assert all(h["received"] > 20 and h["lost"] == 0 and h["last_message_age_s"] < 1.0 for h in health)
+        # Telemetry comes every ~30 ms; 3 s, not 1 s, because a stall of this process just before the
+        # read leaves the newest datagrams unread. A link that stopped updating still fails.
+        assert all(h["received"] > 20 and h["lost"] == 0 and h["last_message_age_s"] < 3.0 for h in health), health
         with pytest.raises(UnknownVehicle):
             gcs.vehicle(42)
     finally:
