@@ -23,6 +23,7 @@ arrays, so `keep()` and switching between `step()` and `run_frame()` work for bo
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import ModuleType
 
 import numpy as np
 
@@ -61,13 +62,8 @@ class BatchPlant:
         self.time_s = 0.0
         self._step_count = 0
         self.backend = backend
-        self._kernel = None
         if backend == "numba":
-            # Imported here: numba's import and the kernel's (cached) compilation cost only its users.
-            from . import batch_kernel
-
-            self._kernel = batch_kernel
-            self._constants = batch_kernel.kernel_constants(self.airframe)
+            self._constants = _batch_kernel().kernel_constants(self.airframe)
             self._mixers = (np.ascontiguousarray(self.dynamics.mixer), np.ascontiguousarray(self.controller.mixer_inv))
 
     def start_airborne(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None,
@@ -117,7 +113,7 @@ class BatchPlant:
 
     def step(self) -> None:
         """One physics step; the position loop runs at frame starts, as in Fleet.step."""
-        if self._kernel is not None:
+        if self.backend == "numba":
             self._advance(1)
             return
         frame_start = self._step_count % self.steps_per_frame == 0
@@ -128,7 +124,7 @@ class BatchPlant:
 
     def run_frame(self) -> None:
         """The physics steps of one frame (setpoints held)."""
-        if self._kernel is not None:
+        if self.backend == "numba":
             self._advance(self.steps_per_frame)
             return
         for _ in range(self.steps_per_frame):
@@ -136,7 +132,7 @@ class BatchPlant:
 
     def _advance(self, steps: int) -> None:
         """`steps` physics steps in one kernel call, the position loop where the numpy path runs it."""
-        kernel, ctl, st = self._kernel, self.controller, self.state
+        kernel, ctl, st = _batch_kernel(), self.controller, self.state
         if self.setpoints.motors.dtype != np.int8 or self.gains.rate_bandwidth.shape != (3,):
             raise SimError("the numba backend needs int8 motor codes and one (3,) rate_bandwidth for all vehicles")
         outer_at = (self._step_count + np.arange(steps)) % self.steps_per_frame == 0
@@ -160,6 +156,14 @@ class BatchPlant:
 
 
 BACKENDS = ("numba", "numpy")
+
+
+def _batch_kernel() -> ModuleType:
+    """autopilot_sim.batch_kernel, imported on first use: numba's import and the kernel's (cached)
+    compilation cost only the numba backend's users."""
+    from . import batch_kernel
+
+    return batch_kernel
 
 
 def _contiguous(obj: object, names: tuple[str, ...]) -> list[np.ndarray]:
