@@ -72,6 +72,10 @@ async def fly_like_a_user(system, sysid: int) -> dict:
     layer_m = 15.0 + 4.0 * (sysid - 1)
     await param.set_param_float("RTL_RETURN_ALT", layer_m)
     await param.set_param_float("MPC_XY_CRUISE", 6.0)
+    # MAVSDK streams offboard setpoints on wall time; at 5x, PX4's default 1 s loss timeout is 0.2 s
+    # of wall, so a short stall of the test process would fail the vehicle out of OFFBOARD.
+    # 10 s of sim is 2 s of wall.
+    await param.set_param_float("COM_OF_LOSS_T", 10.0)
 
     await action.arm()
     await wait_for(tel.subscribe_armed, bool, 10, "armed")
