@@ -295,16 +295,14 @@ def advance_plant(outer_at, dt_s,
             for m in range(4):
                 rp[m] = tq0 * mixer_inv[m, 1] + tq1 * mixer_inv[m, 2]
                 yaw_mix[m] = tq2 * mixer_inv[m, 3]
-            spread_rp = rp.max() - rp.min()
+            # Spreads by scalar max/min: array.max() would pull numpy's reduction machinery into
+            # the compile (~1 s) for four values.
+            spread_rp = _spread(rp[0], rp[1], rp[2], rp[3])
             rp_scale = min(1.0, rotor_max / max(spread_rp, 1e-9))
             for m in range(4):
                 rp[m] *= rp_scale
-            spread_rp = rp.max() - rp.min()
-            hi, lo = -np.inf, np.inf
-            for m in range(4):
-                hi = max(hi, rp[m] + yaw_mix[m])
-                lo = min(lo, rp[m] + yaw_mix[m])
-            spread_yaw = hi - lo
+            spread_rp = _spread(rp[0], rp[1], rp[2], rp[3])
+            spread_yaw = _spread(rp[0] + yaw_mix[0], rp[1] + yaw_mix[1], rp[2] + yaw_mix[2], rp[3] + yaw_mix[3])
             if spread_yaw > rotor_max:
                 yaw_room = min(max((rotor_max - spread_rp) / max(spread_yaw - spread_rp, 1e-9), 0.0), 1.0)
                 for m in range(4):
@@ -312,7 +310,9 @@ def advance_plant(outer_at, dt_s,
             base = collective / 4.0
             for m in range(4):
                 thrust[m] = base + rp[m] + yaw_mix[m]
-            shift = max(thrust.max() - rotor_max, 0.0) - max(-thrust.min(), 0.0)
+            t_hi = max(max(thrust[0], thrust[1]), max(thrust[2], thrust[3]))
+            t_lo = min(min(thrust[0], thrust[1]), min(thrust[2], thrust[3]))
+            shift = max(t_hi - rotor_max, 0.0) - max(-t_lo, 0.0)
             for m in range(4):
                 thrust[m] = min(max(thrust[m] - shift, 0.0), rotor_max)
             if not flying:
@@ -363,6 +363,12 @@ def _nan_to_num(v: float) -> float:
     if np.isinf(v):
         return _FLOAT_MAX if v > 0 else -_FLOAT_MAX
     return v
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _spread(a: float, b: float, c: float, d: float) -> float:
+    """max - min of four values."""
+    return max(max(a, b), max(c, d)) - min(min(a, b), min(c, d))
 
 
 @numba.njit(cache=True, error_model="numpy")
