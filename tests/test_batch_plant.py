@@ -121,6 +121,7 @@ def _varied_targets(t: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     pos[6] = base[6] + [2.0, 2.0, 0.0]
     pos[7] = base[7] + [0.0, 4.0 * t, 0.0]
     vel[7] = [0.0, 4.0, 0.0]
+    vel[8] = [20.0, 5.0, -8.0] if t < 1.5 else [0.0, 0.0, 0.0]  # beyond the speed limits
     yaw[0] = 1.2 if t > 0.5 else np.nan  # yaw set, then held
     yaw[2] = 3.1 if t < 1.0 else -3.1  # across the +-pi wrap
     yaw[5] = -2.0
@@ -128,19 +129,24 @@ def _varied_targets(t: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> list[np.ndarray]:
-    """3 s of varied setpoints for 8 vehicles, with every path BatchPlant has: run_frame, single
+    """3 s of varied setpoints for 9 vehicles, with every path BatchPlant has: run_frame, single
     step() calls (also across a frame boundary), keep() midway, a controller reset, a yaw rate,
     idle and stopped motors and an attitude-mode interval. Returns the states after every frame."""
     from autopilot_sim.controller import MOTORS_FLYING, MOTORS_IDLE, MOTORS_OFF
+    from autopilot_sim.physics import quat_multiply
 
-    n = 8
+    n = 9
     plant = BatchPlant(n, physics_hz=physics_hz, frame_hz=50.0, backend=backend)
+    plant.gains.xy_vel_i[3] = plant.gains.z_vel_i[3] = 40.0  # drives the integrator into its +-4 clip
     if tweak_kernel:
         from autopilot_sim.batch_kernel import C_SETTLE
 
         plant._constants[C_SETTLE] *= 1.01
     start = np.column_stack([4.0 * np.arange(n), np.zeros(n), np.full(n, -10.0)])
-    plant.start_airborne(start, yaw_rad=np.linspace(-3.0, 3.0, n))
+    start_yaw = np.linspace(-3.0, 3.0, n)
+    plant.start_airborne(start, yaw_rad=start_yaw)
+    heading = np.array([[np.cos(start_yaw[7] / 2), 0.0, 0.0, np.sin(start_yaw[7] / 2)]])
+    roll_46_deg = quat_multiply(heading, np.array([[np.cos(0.4), np.sin(0.4), 0.0, 0.0]]))[0]
     ids = np.arange(n)  # plant row -> original vehicle
     out = []
     for f in range(150):
@@ -153,7 +159,7 @@ def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> 
         sp.motors[(ids == 6) & (20 <= f < 25)] = MOTORS_OFF
         in_attitude = (ids == 7) & (60 <= f < 75)
         sp.attitude_mode[:] = in_attitude
-        sp.attitude_quat[in_attitude] = [np.cos(0.1), np.sin(0.1), 0.0, 0.0]  # 11.5 deg roll
+        sp.attitude_quat[in_attitude] = roll_46_deg  # a step large enough for the rate and rotor limits
         sp.attitude_thrust[in_attitude] = 0.55
         if f == 50:
             plant.controller.reset(int(np.flatnonzero(ids == 4)[0]))
@@ -179,7 +185,7 @@ def test_numba_backend_equals_the_numpy_backend(physics_hz: float) -> None:
     worst_pos = max(float(np.abs(a[:, 0:3] - b[:, 0:3]).max()) for a, b in zip(ref, fast, strict=True))
     worst_vel = max(float(np.abs(a[:, 3:6] - b[:, 3:6]).max()) for a, b in zip(ref, fast, strict=True))
     worst_att = max(float(np.abs(a[:, 6:] - b[:, 6:]).max()) for a, b in zip(ref, fast, strict=True))
-    assert ref[-1].shape[0] == 6  # keep() dropped two
+    assert ref[-1].shape[0] == 7  # keep() dropped two
     assert worst_pos <= 1e-9 and worst_vel <= 1e-9 and worst_att <= 1e-9
     # The comparison is sensitive: the flights are not trivial and a 1 % change of one constant
     # in the kernel shows up far above the tolerance.
