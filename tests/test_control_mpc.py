@@ -215,3 +215,24 @@ def test_priority_waves_plan_the_higher_index_against_the_fresh_plan() -> None:
     plans = ctl._published(pos, np.zeros((2, 2)))
     gap = np.linalg.norm(plans[0] - plans[1], axis=1).min() - 0.8 - CFG.pair_margin_m
     assert gap >= -0.05  # the fresh plans do not conflict
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_replan_starts_from_the_plan_state_only_when_continuous(continuous: bool) -> None:
+    trig = EventTrigger(dt_s=CFG.dt_s, always=True, pos_tol_m=0.5, vel_tol_mps=1.0)
+    ctl = EventTriggeredMpc(CFG, 1, trig, continuous_replan=continuous)
+    goal = np.array([[20.0, 0.0]])
+    first = ctl.step(np.zeros((1, 2)), np.zeros((1, 2)), goal, 0.4)
+    planned_pos = first.results[0].pos_m[0, 1]  # where the plan is one step later
+    planned_vel = first.results[0].vel_mps[0, 1]
+    # The vehicle lags its plan by 0.2 m (inside the tolerance): no state_deviation.
+    measured = planned_pos[None] - np.array([[0.2, 0.0]])
+    out = ctl.step(measured, planned_vel[None], goal, 0.4)
+    assert "state_deviation" not in out.reasons[0]
+    start = out.results[0].pos_m[0, 0]
+    assert np.allclose(start, planned_pos if continuous else measured[0], atol=1e-9)
+    # Off the plan by more than the tolerance: always from the measured state.
+    far = planned_pos[None] + np.array([[0.0, 1.5]])
+    out = ctl.step(far, planned_vel[None], goal, 0.4)
+    assert "state_deviation" in out.reasons[0]
+    assert np.allclose(out.results[0].pos_m[0, 0], far[0], atol=1e-9)

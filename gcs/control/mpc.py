@@ -1047,15 +1047,25 @@ class EventTriggeredMpc:
     block-diagonal OSQP call per wave. A UAV whose plan still conflicts with a lower-index
     UAV's after the waves re-solves once more in the same step (max_waves bounds the calls).
 
+    Re-plans start from the measured state. With continuous_replan a UAV that still tracks its
+    cached plan (no 'state_deviation') re-plans from the plan's state at this step instead, so
+    the setpoint stream stays continuous and the vehicle's position loop keeps correcting its
+    tracking lag. Measured on 240 tuning rounds of bench avoidance (seed 2): re-solving every step
+    from the measured state hands the lag to each new plan (CSR 0.8875, CCR 0.1125), from the
+    plan's state it does far better (0.9792 / 0.0208); the event-triggered controller, which
+    re-plans rarely and mostly when something changed, did better from the measured state
+    (1.0 / 0 against 0.9833 / 0.0042, with 22 % more solves), hence the default.
+
     solve_count counts MPC solves (QP batches); uav_solve_count the UAV plans they produced.
     Everything per UAV is an array; `active` leaves UAVs out (landed, retired): they are neither
     checked, solved nor published."""
 
     def __init__(self, config: MpcConfig, n_uav: int, trigger: EventTrigger | None = None,
-                 max_waves: int = 8) -> None:
+                 max_waves: int = 8, continuous_replan: bool = False) -> None:
         if n_uav < 1 or max_waves < 1:
             raise ControlError("n_uav and max_waves must be >= 1")
         self.config, self.n_uav, self.max_waves = config, n_uav, max_waves
+        self.continuous_replan = continuous_replan
         self.trigger = trigger or EventTrigger(dt_s=config.dt_s, pair_margin_m=config.pair_margin_m,
                                                min_remaining_steps=max(1, config.horizon // 2))
         if abs(self.trigger.dt_s - config.dt_s) > 1e-12:
@@ -1119,7 +1129,8 @@ class EventTriggeredMpc:
         return np.concatenate([i, j]), np.concatenate([j, i])
 
     def _solve(self, idx: IntArray, act: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray,
-               rad: FloatArray, obstacles: Obstacles | None, ref_pos_m: FloatArray | None) -> MpcResult:
+               rad: FloatArray, obstacles: Obstacles | None, ref_pos_m: FloatArray | None,
+               start: tuple[FloatArray, FloatArray]) -> MpcResult:
         assert self._u_last is not None
         hor, n, d = self.config.horizon, pos.shape[0], pos.shape[1]
         pub = self._published(pos, vel)
@@ -1127,7 +1138,8 @@ class EventTriggeredMpc:
         where[idx] = np.arange(idx.size)
         ref = None if ref_pos_m is None else np.asarray(ref_pos_m, dtype=float)[idx]
         warm = None if self._dual is None else self._dual[idx]
-        res = self.mpc.solve(pos[idx], vel[idx], goal[idx], rad[idx], obstacles=obstacles,
+        start_pos, start_vel = start
+        res = self.mpc.solve(start_pos[idx], start_vel[idx], goal[idx], rad[idx], obstacles=obstacles,
                              traffic=Traffic(pub[act], rad[act], where[act]), u_prev_mps2=self._u_last[idx],
                              ref_pos_m=ref, guess_pos_m=pub[idx], guess_u_mps2=self._shifted_u(idx, d),
                              warm_dual=warm)
@@ -1147,6 +1159,18 @@ class EventTriggeredMpc:
         # A braking plan is played for this step but not cached: the UAV re-solves next tick.
         self._offset[idx] = np.where(res.fallback, -1, 0)
         return res
+
+    def _start_states(self, pos: FloatArray, vel: FloatArray, deviated: BoolArray) -> tuple[FloatArray, FloatArray]:
+        """Initial states of this step's re-plans: the cached plan's state now for UAVs that
+        track it (see continuous_replan), the measured state for the others."""
+        start_pos, start_vel = pos.copy(), vel.copy()
+        if not self.continuous_replan or self._plan_pos is None or self._plan_vel is None:
+            return start_pos, start_vel
+        hor = self.config.horizon
+        keep = np.flatnonzero(self._has_plan & ~deviated & (self._offset >= 0) & (self._offset <= hor))
+        start_pos[keep] = self._plan_pos[keep, self._offset[keep]]
+        start_vel[keep] = self._plan_vel[keep, self._offset[keep]]
+        return start_pos, start_vel
 
     def _conflicted(self, pos: FloatArray, vel: FloatArray, rad: FloatArray, ci: IntArray, cj: IntArray) -> BoolArray:
         """(n,) UAVs i whose published plan comes within the pair distance of a plan of j < i."""
@@ -1193,6 +1217,7 @@ class EventTriggeredMpc:
         for r in names:
             fired |= masks[r]
         reasons = tuple(tuple(r for r in names if masks[r][i]) for i in range(n))
+        start = self._start_states(pos, vel, masks["state_deviation"])
         results: list[MpcResult] = []
         ci, cj = cand
         lower = cj < ci  # j < i: j has priority over i
@@ -1209,7 +1234,7 @@ class EventTriggeredMpc:
             waiting = np.zeros(n, dtype=bool)
             waiting[ci[todo[ci] & todo[cj]]] = True
             wave = np.flatnonzero(todo & ~waiting)
-            results.append(self._solve(wave, act, pos, vel, goal, rad, obstacles, ref_pos_m))
+            results.append(self._solve(wave, act, pos, vel, goal, rad, obstacles, ref_pos_m, start))
             times[wave] += 1
             todo[wave] = False
         u = np.zeros((n, d))
