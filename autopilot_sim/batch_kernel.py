@@ -21,14 +21,15 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .controller import ATTITUDE_LAG_S, IDLE_THRUST_FRACTION, MOTORS_FLYING, MOTORS_OFF, SETTLE_TIME_S
+from .controller import ATTITUDE_LAG_S, IDLE_THRUST_FRACTION, MIXER_TOL_N, MOTORS_FLYING, MOTORS_OFF, SETTLE_TIME_S
 from .physics import GRAVITY_MPS2, Airframe
 
 # Slots of the constants vector (one small array instead of a dozen scalar arguments).
 C_MASS, C_ROTOR_MAX, C_MOTOR_TAU, C_DRAG_LIN, C_DRAG_QUAD, C_GRAVITY = 0, 1, 2, 3, 4, 5
 C_SETTLE, C_LAG, C_IDLE, C_MOTORS_FLYING, C_MOTORS_OFF = 6, 7, 8, 9, 10
 C_IX, C_IY, C_IZ = 11, 12, 13
-N_CONSTANTS = 14
+C_MIXER_TOL = 14
+N_CONSTANTS = 15
 _FLOAT_MAX = np.finfo(np.float64).max  # what np.nan_to_num makes of +inf
 
 # Argument groups in the kernel's order: BatchPlant gathers them by these attribute names.
@@ -57,6 +58,7 @@ def kernel_constants(airframe: Airframe) -> np.ndarray:
     c[C_MOTORS_FLYING] = MOTORS_FLYING
     c[C_MOTORS_OFF] = MOTORS_OFF
     c[C_IX], c[C_IY], c[C_IZ] = airframe.inertia_kgm2
+    c[C_MIXER_TOL] = MIXER_TOL_N
     return c
 
 
@@ -110,6 +112,7 @@ def advance_plant(outer_at, dt_s,
     updated in place. accel_out gets the last step's mean RK4 acceleration."""
     n = pos.shape[0]
     rotor_max = c[C_ROTOR_MAX]
+    mixer_tol = c[C_MIXER_TOL]
     thrust_max = 4.0 * rotor_max
     gravity = c[C_GRAVITY]
     settle = c[C_SETTLE]
@@ -303,7 +306,7 @@ def advance_plant(outer_at, dt_s,
                 rp[m] *= rp_scale
             spread_rp = _spread(rp[0], rp[1], rp[2], rp[3])
             spread_yaw = _spread(rp[0] + yaw_mix[0], rp[1] + yaw_mix[1], rp[2] + yaw_mix[2], rp[3] + yaw_mix[3])
-            if spread_yaw > rotor_max:
+            if spread_yaw > rotor_max + mixer_tol:  # as controller.py, see there
                 yaw_room = min(max((rotor_max - spread_rp) / max(spread_yaw - spread_rp, 1e-9), 0.0), 1.0)
                 for m in range(4):
                     yaw_mix[m] *= yaw_room

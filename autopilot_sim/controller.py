@@ -84,6 +84,7 @@ MOTORS_OFF, MOTORS_IDLE, MOTORS_FLYING = 0, 1, 2
 IDLE_THRUST_FRACTION = 0.05
 SETTLE_TIME_S = 0.15  # time constant of the smoothed setpoint's final approach
 ATTITUDE_LAG_S = 0.12  # how long the tilt takes to follow a thrust-vector change
+MIXER_TOL_N = 1e-9  # see the mixer's yaw-room test
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -278,7 +279,9 @@ class CascadedController:
         spread_rp = rp.max(axis=1) - rp.min(axis=1)
         spread_yaw = (rp + yaw).max(axis=1) - (rp + yaw).min(axis=1)
         yaw_room = np.clip((t_max - spread_rp) / np.maximum(spread_yaw - spread_rp, 1e-9), 0.0, 1.0)
-        yaw *= np.where(spread_yaw > t_max, yaw_room, 1.0)[:, None]
+        # 1 nN of tolerance: with roll/pitch saturated along a diagonal the yaw-free spread equals
+        # t_max to the last bit, and a round-off difference must not switch yaw authority off.
+        yaw *= np.where(spread_yaw > t_max + MIXER_TOL_N, yaw_room, 1.0)[:, None]
         thrust = base + rp + yaw
         over = np.maximum(thrust.max(axis=1) - t_max, 0.0)
         under = np.maximum(-thrust.min(axis=1), 0.0)

@@ -910,6 +910,9 @@ def run(args: argparse.Namespace) -> int:
         Path(args.write_scenario_file).write_text(json.dumps(camp.to_json(), indent=1))
     jobs = [(camp.arena, camp.uav, s.to_json(), camp.dt_s, camp.time_limit_s, methods, float(args.physics_hz))
             for s in camp.scenes]
+    # Compile (or load) the plant's numba kernel once here: forked workers inherit it instead of
+    # each compiling its own, and the compile stays out of the measured time.
+    BatchPlant(1, physics_hz=float(args.physics_hz), frame_hz=FRAME_HZ).run_frame()
     t0 = time.perf_counter()
     workers = max(1, min(int(args.workers), len(jobs)))
     if workers == 1:
