@@ -46,8 +46,10 @@ Baseline parameters (tuned on seed-2 scenes, 8 scenes x 4 rounds, before any rep
           e.g. (1.5, 3) 0.06, (3, 3) 0.0. A potential field cannot out-brake obstacles as fast as the UAV.
   dcbf_mpc_*: bench.mpc_config (horizon 15 x 0.2 s, 8 D-CBF slots, per-UAV QPs, tracking of the
           guide's carrot); trigger tolerances 0.5 m / 1 m/s, plan renewed when half is used.
-  For sweeps, environment variables override these: CBF_GAMMA, APF_BASE, APF_GAIN and MPC_TUNE (a
-  JSON object of MpcConfig fields).
+  For sweeps, environment variables override these: CBF_GAMMA, APF_BASE, APF_GAIN, MPC_TUNE (a
+  JSON object of MpcConfig fields) and CBF_TUNE (SafetyConfig fields). cbf_qp keeps OSQP's 1e-5
+  tolerances: 1e-4 (backoff 5 mm) and 1e-3 (2 cm) were 40 % cheaper but dropped its CSR from 0.94
+  to 0.89 and 0.88 on 160 seed-2 rounds.
 
 Episode rules: a UAV within GOAL_TOL_M of its goal has arrived and is retired from the round
 (it lands: no longer flown, checked or avoided). A round is a success when all 5 UAVs arrive
@@ -550,9 +552,9 @@ class CbfQpMethod(NoneMethod):
     def __init__(self, uav: dict, rounds: int, **_: Any) -> None:
         super().__init__(uav)
         self.rounds = rounds
+        tune = {"norm_polygon_sides": 8, **json.loads(os.environ.get("CBF_TUNE", "{}"))}
         self.filter = SafetyFilter(SafetyConfig(dt_s=DT_S, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
-                                                pair_margin_m=CTRL_MARGIN_M, gamma=self.gamma,
-                                                norm_polygon_sides=8), dim=2)
+                                                pair_margin_m=CTRL_MARGIN_M, gamma=self.gamma, **tune), dim=2)
         self.solves = 0
 
     def command(self, w: World) -> Command:
