@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m
 
@@ -34,6 +34,7 @@ def test_unknown_px4_modes_are_refused():
     assert from_px4(42, 0) is None
 
 
+@settings(deadline=None)  # Hypothesis' default 200 ms per example fails (as Flaky) when CI stalls us
 @given(st.integers(0, 0x7F7FFFFF))
 def test_int32_params_travel_bytewise(value):
     # Non-negative only: negative int32 bit patterns are float NaNs, which pymavlink's float
