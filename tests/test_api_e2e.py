@@ -33,7 +33,8 @@ def _sites(stack, ids):
 
 
 def test_auth_roles_and_health(stack):
-    assert httpx.get(stack.service.url + "/healthz").status_code == 200
+    # httpx's default 5 s timeout is too short for a service that a loaded CI machine stalls.
+    assert httpx.get(stack.service.url + "/healthz", timeout=30.0).status_code == 200
     anon = stack.client()
     r = anon.get("/missions")
     assert r.status_code == 401 and "bearer" in r.json()["detail"].lower()
