@@ -139,7 +139,12 @@ def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: s
     db_url = db_url or f"sqlite:///{tmp_path / 'uavcluster.db'}"
     commander = officer_token(db_url, "alice", "commander")
     observer = officer_token(db_url, "bob", "observer")
-    with run_sim(tmp_path, vehicles, speedup, extra=["--world", str(WORLD)]) as sim:
+    # The service's formation loop streams offboard setpoints on wall time; PX4's default 1 s loss
+    # timeout is 1/speedup s of wall, so a CI stall of the service that short failed the mission.
+    # One wall second at any speedup (never less than the default).
+    loss_timeout_s = max(1.0, speedup)
+    extra = ["--world", str(WORLD), "--param", f"COM_OF_LOSS_T={loss_timeout_s:g}"]
+    with run_sim(tmp_path, vehicles, speedup, extra=extra) as sim:
         service = Service(free_tcp_port(), db_url, sim.gcs_port, speedup, tmp_path / "service.log")
         try:
             service.start(vehicles)
