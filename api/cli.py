@@ -17,6 +17,7 @@ BENCHMARKS = {
     "control": ("bench.bench_control", "control tick cost against cluster size"),
     "gcs": ("bench.bench_gcs", "the central loop flying emulated vehicles over UDP"),
     "avoidance": ("bench.bench_avoidance", "the paper's collision-avoidance campaign, methods side by side"),
+    "plant": ("bench.bench_plant", "batch plant frame cost, numpy against the numba kernel"),
     "api": ("bench.bench_api", "reads and mission submissions against the running stack"),
 }
 

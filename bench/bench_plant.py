@@ -6,7 +6,7 @@ it from numba's on-disk cache) is timed separately as compile_s and excluded fro
 Each figure is the best of `--repeats` runs of `--frames` frames (the machine is shared; the best
 run is the least disturbed one). The last line printed is one JSON object.
 
-    .venv/bin/python -m bench.bench_plant [--vehicles 50,250,1500] [--frames 50] [--repeats 3]
+    .venv/bin/uavcluster bench plant [--vehicles 50,250,1500] [--frames 50] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -64,15 +64,22 @@ def _first_call_s() -> tuple[float, bool]:
     return spent, compiled
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bench_plant", description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicles", default="50,250,1500", help="comma-separated fleet sizes")
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args(argv)
-    sizes = [int(v) for v in args.vehicles.split(",")]
+    parser.add_argument("--json", action="store_true", help="accepted for symmetry: the JSON line is always printed")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        sizes = [int(v) for v in str(args.vehicles).split(",")]
+    except ValueError:
+        print(f"bench plant: --vehicles must be comma-separated integers, got {args.vehicles!r}")
+        return 2
     if not sizes or min(sizes) < 1 or args.frames < 1 or args.repeats < 1:
-        parser.error("--vehicles, --frames and --repeats must be positive")
+        print("bench plant: --vehicles, --frames and --repeats must be positive")
+        return 2
     compile_s, compiled = _first_call_s()
     out = {"vehicles": sizes, "physics_hz": PHYSICS_HZ, "frame_hz": FRAME_HZ, "numpy_ms_per_frame": [],
            "numba_ms_per_frame": [], "speedup": [], "compile_s": round(compile_s, 3), "compiled": compiled}
@@ -86,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"first kernel call {compile_s:.2f} s ({'compiled' if compiled else 'loaded from cache'})")
     print(json.dumps(out))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench_plant", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
