@@ -32,6 +32,9 @@ from .ground_control import GroundControl
 
 M = mavlink
 STALE_S = 1.0
+# Every vehicle silent at once is the link's (or the emulator host's) hiccup more often than a
+# fleet-wide failure: wait this long before giving the whole formation up.
+FLEET_SILENCE_S = 3.0
 WARMUP_S = 0.5  # setpoints stream this long before OFFBOARD is requested
 BATCH_WINDOW = 0.5  # after the first sample of a cycle, wait at most this many periods for the rest
 
@@ -224,7 +227,7 @@ class FormationFlight:
                     self.stats.late_telemetry += 1
                 tick_start = loop.time()
                 chain = self._tick(chain, (tick_start - start) * self.time_scale,
-                                   (tick_start - last) * self.time_scale)
+                                   (tick_start - last) * self.time_scale, loop_gap_s=tick_start - last)
                 spent = loop.time() - tick_start
                 self.stats.tick_ms.append(spent * 1e3)
                 self.stats.ticks += 1
@@ -236,10 +239,16 @@ class FormationFlight:
         self.stats.wall_s = loop.time() - start
         return self.stats
 
-    def _tick(self, chain: ReferenceState, t_s: float, dt_s: float) -> ReferenceState:
+    def _tick(self, chain: ReferenceState, t_s: float, dt_s: float, loop_gap_s: float = 0.0) -> ReferenceState:
         loop_now = self.gcs.now()
         pos, vel, seen = self.measured()
         stale = (loop_now - seen > STALE_S) & self._active
+        if loop_gap_s > 0.5 * STALE_S:
+            # This process itself did not run for a while (a stalled host): the datagrams that
+            # arrived meanwhile are still unread, so silence says nothing about the vehicles yet.
+            stale[:] = False
+        if stale.any() and stale[self._active].all() and loop_now - seen[self._active].max() <= FLEET_SILENCE_S:
+            stale[:] = False
         if stale.any():
             for k in np.flatnonzero(stale):
                 self.stats.dropped.append(self.sysids[k])
