@@ -39,6 +39,19 @@ WARMUP_S = 0.5  # setpoints stream this long before OFFBOARD is requested
 BATCH_WINDOW = 0.5  # after the first sample of a cycle, wait at most this many periods for the rest
 
 
+def stale_vehicles(now_s: float, last_seen_s: np.ndarray, active: np.ndarray, loop_gap_s: float) -> np.ndarray:
+    """Which active vehicles to drop from the formation: silent for more than STALE_S, unless
+    the loop itself just stalled (loop_gap_s, wall seconds since its last tick, above STALE_S / 2:
+    the datagrams that arrived meanwhile are still unread, so silence says nothing yet) or every
+    active vehicle went silent at once less than FLEET_SILENCE_S ago (a link or host hiccup)."""
+    stale = (now_s - last_seen_s > STALE_S) & active
+    if loop_gap_s > 0.5 * STALE_S:
+        return np.zeros_like(stale)
+    if stale.any() and stale[active].all() and now_s - last_seen_s[active].max() <= FLEET_SILENCE_S:
+        return np.zeros_like(stale)
+    return stale
+
+
 def _finite(x: float) -> float | None:
     return round(x, 3) if math.isfinite(x) else None  # JSON has no infinity
 
@@ -242,13 +255,7 @@ class FormationFlight:
     def _tick(self, chain: ReferenceState, t_s: float, dt_s: float, loop_gap_s: float = 0.0) -> ReferenceState:
         loop_now = self.gcs.now()
         pos, vel, seen = self.measured()
-        stale = (loop_now - seen > STALE_S) & self._active
-        if loop_gap_s > 0.5 * STALE_S:
-            # This process itself did not run for a while (a stalled host): the datagrams that
-            # arrived meanwhile are still unread, so silence says nothing about the vehicles yet.
-            stale[:] = False
-        if stale.any() and stale[self._active].all() and loop_now - seen[self._active].max() <= FLEET_SILENCE_S:
-            stale[:] = False
+        stale = stale_vehicles(loop_now, seen, self._active, loop_gap_s)
         if stale.any():
             for k in np.flatnonzero(stale):
                 self.stats.dropped.append(self.sysids[k])
