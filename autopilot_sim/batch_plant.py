@@ -18,10 +18,10 @@ Two backends compute the same thing: "numpy" calls `CascadedController.compute` 
 "numba" (the default) runs autopilot_sim.batch_kernel, a compiled transcription of both that
 advances every vehicle through a whole frame in one call, on the same state and controller
 arrays, so `keep()` and switching between `step()` and `run_frame()` work for both.
-They agree to round-off (~1e-14 m). A long closed-loop run can still split where the controller
-itself decides by round-off: its mixer's `spread_yaw > t_max` test when roll/pitch saturate along a
-diagonal (the highest and lowest rotor spin the same way, so yaw leaves the spread at t_max give
-or take an ulp); a 1e-13 m change of the start splits the numpy path there just the same.
+They agree to round-off (~1e-14 m). The mixer's yaw-room test carries a 1 nN tolerance
+(controller.MIXER_TOL_N) because with roll/pitch saturated along a diagonal its two sides are
+equal to the last bit; a closed loop (a controller reading the plant) can still amplify round-off
+elsewhere, so long benchmark runs of the two backends agree statistically, not bit for bit.
 """
 
 from __future__ import annotations
