@@ -22,6 +22,8 @@ from sqlalchemy import (
     Text,
     create_engine,
     event,
+    inspect,
+    text,
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
@@ -136,7 +138,38 @@ def make_engine(url: str = DEFAULT_DB_URL) -> Engine:
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
     Base.metadata.create_all(engine)
+    add_missing_columns(engine)
     return engine
+
+
+class SchemaError(RuntimeError):
+    """The database has a table this version cannot use as it is."""
+
+
+def add_missing_columns(engine: Engine) -> list[str]:
+    """Bring tables made by an older version up to the models by adding the columns they lack
+    (create_all only creates missing tables). Only additive, data-keeping changes: a new column
+    must be nullable or have a scalar default, which existing rows then get. Returns the
+    "table.column" names added."""
+    insp = inspect(engine)
+    added = []
+    for table in Base.metadata.sorted_tables:
+        have = {c["name"] for c in insp.get_columns(table.name)}
+        for col in table.columns:
+            if col.name in have:
+                continue
+            default = col.default.arg if col.default is not None and col.default.is_scalar else None
+            if default is None and not col.nullable:
+                raise SchemaError(f"table {table.name} lacks column {col.name}, which has no default to give "
+                                  "existing rows; this database was made by an incompatible version")
+            ddl = f"ALTER TABLE {table.name} ADD COLUMN {col.name} {col.type.compile(dialect=engine.dialect)}"
+            if default is not None:
+                quoted = "'" + default.replace("'", "''") + "'" if isinstance(default, str) else str(default)
+                ddl += f" DEFAULT {quoted}"
+            with engine.begin() as conn:
+                conn.execute(text(ddl))
+            added.append(f"{table.name}.{col.name}")
+    return added
 
 
 def session_factory(engine: Engine) -> sessionmaker:
