@@ -22,7 +22,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 test: $(STAMP) lint
-	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 bench-sim: $(STAMP)
 	$(VENV)/bin/uavcluster bench sim --vehicles 200 --seconds 10 --json

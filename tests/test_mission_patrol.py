@@ -110,7 +110,14 @@ def test_exact_separation_matches_dense_sampling(seed):
     pb = np.column_stack([np.interp(dense, b[:, 0], b[:, k]) for k in (1, 2, 3)])
     sampled = float(np.linalg.norm(pa - pb, axis=1).min())
     assert exact <= sampled + 1e-9
-    assert sampled - exact < 0.05  # relative speed < 60 m/s, 1 ms steps: at most 0.03 m apart
+
+    def top_speed(track):
+        return float(np.max(np.linalg.norm(np.diff(track[:, 1:], axis=0), axis=1) / np.diff(track[:, 0])))
+
+    # The true closest approach lies within one sampling step of a sample, and the separation
+    # changes at most at the sum of the two top speeds (random points close in time are fast).
+    step = dense[1] - dense[0]
+    assert sampled - exact <= (top_speed(a) + top_speed(b)) * step + 1e-9
 
 
 def test_intruder_encounters_and_closest_approach():
