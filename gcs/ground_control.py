@@ -22,15 +22,19 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .errors import CommandError, GcsError, MissionTransferError, ParamError, UnknownVehicle
+from .errors import CommandError, GcsError, MissionTransferError, UnknownVehicle
 from .links import LinkUrl, MavlinkLink
-from .px4 import decode_param, encode_param, mode_numbers
+from .parameters import AUTOPILOT, Parameters
+from .px4 import mode_numbers
 from .state import FleetState, VehicleState
 from .tlog import TlogWriter
+from .upload_checks import check_items
 
 M = mavlink
 log = logging.getLogger("gcs")
 FORCE_MAGIC = 21196
+# PX4 refuses to arm in these navigation states; the GCS switches to HOLD first.
+NO_ARM_MODES = frozenset({"RTL", "LAND", "PRECLAND"})
 
 
 def _degE7(deg: float) -> int:
@@ -75,10 +79,10 @@ class Outcome:
 
 
 class _Waiter:
-    __slots__ = ("sysid", "types", "cond", "future")
+    __slots__ = ("sysid", "types", "cond", "future", "component")
 
-    def __init__(self, sysid: int, types: frozenset[str], cond, future: asyncio.Future):
-        self.sysid, self.types, self.cond, self.future = sysid, types, cond, future
+    def __init__(self, sysid: int, types: frozenset[str], cond, future: asyncio.Future, component: int | None):
+        self.sysid, self.types, self.cond, self.future, self.component = sysid, types, cond, future, component
 
 
 class GroundControl:
@@ -95,6 +99,7 @@ class GroundControl:
         self.command_retries = 3
         self.mission_timeout_s = 1.5
         self.mission_retries = 5
+        self.params = Parameters(self)
 
     def now(self) -> float:
         if self._clock is not None:
@@ -145,11 +150,12 @@ class GroundControl:
         self.state.handle(link.name, msg)
         if not self._waiters:
             return
-        sysid, kind = msg.get_srcSystem(), msg.get_type()
+        sysid, kind, compid = msg.get_srcSystem(), msg.get_type(), msg.get_srcComponent()
         for w in list(self._waiters):
             if w.future.done():
                 self._waiters.remove(w)
-            elif (w.sysid == sysid or w.sysid == 0) and kind in w.types and (w.cond is None or w.cond(msg)):
+            elif ((w.sysid == sysid or w.sysid == 0) and kind in w.types
+                  and (w.component is None or w.component == compid) and (w.cond is None or w.cond(msg))):
                 w.future.set_result(msg)
                 self._waiters.remove(w)
 
@@ -167,11 +173,13 @@ class GroundControl:
     def send(self, sysid: int, msg) -> None:
         self._link_for(sysid).send(sysid, msg)
 
-    def expect(self, sysid: int, types: str | Iterable[str], cond=None) -> asyncio.Future:
-        """A future for the next matching message; create it before sending the request."""
+    def expect(self, sysid: int, types: str | Iterable[str], cond=None, component: int | None = AUTOPILOT
+               ) -> asyncio.Future:
+        """A future for the next matching message from that component (None: any component of the
+        system); create it before sending the request."""
         fut = asyncio.get_running_loop().create_future()
         kinds = frozenset([types] if isinstance(types, str) else types)
-        self._waiters.append(_Waiter(sysid, kinds, cond, fut))
+        self._waiters.append(_Waiter(sysid, kinds, cond, fut, component))
         return fut
 
     async def wait_message(self, sysid: int, types, cond=None, timeout_s: float = 5.0):
@@ -210,10 +218,13 @@ class GroundControl:
             await asyncio.sleep(0.05)
         raise GcsError(f"vehicles not ready after {timeout_s} s: have {[v.sysid for v in self.vehicles()]}")
 
-    def subscribe(self, callback: Callable[[int, object], None]) -> Callable[[], None]:
-        """Call callback(sysid, message) for every message from a vehicle; returns an unsubscribe."""
-        self.state.listeners.append(callback)
-        return lambda: self.state.listeners.remove(callback) if callback in self.state.listeners else None
+    def subscribe(self, callback: Callable[[int, object], None], all_components: bool = False
+                  ) -> Callable[[], None]:
+        """Call callback(sysid, message) for every message from a vehicle's autopilot (all_components:
+        also from its payload, camera or companion components); returns an unsubscribe."""
+        listeners = self.state.component_listeners if all_components else self.state.listeners
+        listeners.append(callback)
+        return lambda: listeners.remove(callback) if callback in listeners else None
 
     async def telemetry(self, rate_hz: float = 5.0, sysids: Iterable[int] | None = None):
         """Fleet snapshots (a list of plain dicts) at rate_hz, for dashboards and the web layer."""
@@ -269,6 +280,10 @@ class GroundControl:
         raise CommandError(sysid, command, None, f"{attempts} attempts of {timeout} s")
 
     async def arm(self, sysid: int, force: bool = False):
+        """Arm; a vehicle left in RTL or LAND on the ground (where PX4 refuses to arm) is put in HOLD first."""
+        v = self.state.vehicle(sysid)
+        if v is not None and v.mode in NO_ARM_MODES and not v.armed:
+            await self.set_mode(sysid, "HOLD")
         return await self.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE_MAGIC if force else 0)
 
     async def disarm(self, sysid: int, force: bool = False):
@@ -279,20 +294,25 @@ class GroundControl:
         return await self.command(sysid, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
     async def takeoff(self, sysid: int, alt_m: float | None = None):
-        """Take off to alt_m above home (PX4: through MIS_TAKEOFF_ALT), or to MIS_TAKEOFF_ALT."""
-        if alt_m is not None:
-            await self.set_param(sysid, "MIS_TAKEOFF_ALT", float(alt_m))
+        """Take off to alt_m above home, or to the vehicle's MIS_TAKEOFF_ALT.
+
+        The altitude travels in the command (param7, AMSL, from the vehicle's home), so the
+        vehicle's saved MIS_TAKEOFF_ALT is left as its owner set it."""
         nan = math.nan
-        return await self.command(sysid, M.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan)
+        amsl = nan
+        if alt_m is not None:
+            home = self.vehicle(sysid).home_alt_m
+            if math.isnan(home):
+                raise GcsError(f"vehicle {sysid}: home altitude unknown, cannot take off to {alt_m:g} m above it")
+            amsl = home + float(alt_m)
+        return await self.command(sysid, M.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, amsl)
 
     async def arm_and_takeoff(self, sysid: int, alt_m: float | None = None):
-        """Set the altitude, arm, take off: back to back, since PX4 disarms an armed vehicle that
-        does not take off within COM_DISARM_PRFLT (a group arm followed by a group takeoff can
-        lose a vehicle that way when another vehicle's link is slow)."""
-        if alt_m is not None:
-            await self.set_param(sysid, "MIS_TAKEOFF_ALT", float(alt_m))
+        """Arm and take off back to back, since PX4 disarms an armed vehicle that does not take off
+        within COM_DISARM_PRFLT (a group arm followed by a group takeoff can lose a vehicle that way
+        when another vehicle's link is slow)."""
         await self.arm(sysid)
-        return await self.takeoff(sysid)
+        return await self.takeoff(sysid, alt_m)
 
     async def land(self, sysid: int):
         return await self.command(sysid, M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
@@ -312,51 +332,38 @@ class GroundControl:
         return await self.command(sysid, M.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
 
     # -- parameters --------------------------------------------------------------------------------
-    async def _read_param(self, sysid: int, name: str, timeout_s: float, retries: int):
-        for _ in range(retries + 1):
-            fut = self.expect(sysid, "PARAM_VALUE", lambda p: p.param_id == name)
-            self.send(sysid, M.MAVLink_param_request_read_message(sysid, 1, name.encode(), -1))
-            try:
-                return await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
-                continue
-        raise ParamError(f"vehicle {sysid}: parameter {name} unknown or not answering")
-
-    async def get_param(self, sysid: int, name: str, timeout_s: float = 1.0, retries: int | None = None
-                        ) -> float | int:
-        msg = await self._read_param(sysid, name, timeout_s, self.command_retries if retries is None else retries)
-        return decode_param(msg.param_value, msg.param_type)
+    async def get_param(self, sysid: int, name: str, timeout_s: float = 1.0, retries: int | None = None,
+                        component: int = AUTOPILOT) -> float | int:
+        return await self.params.get(sysid, name, component, timeout_s,
+                                     self.command_retries if retries is None else retries)
 
     async def set_param(self, sysid: int, name: str, value: float | int, param_type: int | None = None,
-                        timeout_s: float = 1.0, retries: int | None = None) -> float | int:
-        """Set and confirm from the echo; the type is asked for first unless given."""
-        retries = self.command_retries if retries is None else retries
-        if param_type is None:
-            param_type = (await self._read_param(sysid, name, timeout_s, retries)).param_type
-        wire = encode_param(value, param_type)
-        for _ in range(retries + 1):
-            fut = self.expect(sysid, "PARAM_VALUE", lambda p: p.param_id == name)
-            self.send(sysid, M.MAVLink_param_set_message(sysid, 1, name.encode(), wire, param_type))
-            try:
-                echo = await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
-                continue
-            got = decode_param(echo.param_value, echo.param_type)
-            if param_type == M.MAV_PARAM_TYPE_REAL32 and not math.isclose(got, float(value), rel_tol=1e-6,
-                                                                          abs_tol=1e-9):
-                raise ParamError(f"vehicle {sysid}: {name} set to {value} but reads back {got}")
-            return got
-        raise ParamError(f"vehicle {sysid}: no echo setting {name}")
+                        timeout_s: float = 1.0, retries: int | None = None, component: int = AUTOPILOT,
+                        remember: bool = False) -> float | int:
+        """Set and confirm from the echo; refused for a parameter the component does not list.
+        remember: journal the old value so `restore_params` can put it back after the mission."""
+        return await self.params.set(sysid, name, value, component, param_type, remember, timeout_s,
+                                     self.command_retries if retries is None else retries)
+
+    async def restore_params(self, sysid: int, component: int = AUTOPILOT) -> dict[str, str]:
+        return await self.params.restore(sysid, component)
 
     # -- missions ----------------------------------------------------------------------------------
     async def upload_mission(self, sysid: int, items: list[MissionItem],
-                             mission_type: int = M.MAV_MISSION_TYPE_MISSION) -> None:
+                             mission_type: int = M.MAV_MISSION_TYPE_MISSION,
+                             max_distance_m: float | None = None) -> None:
+        """Upload a mission (or fence/rally list). Before anything is sent, every item that flies
+        somewhere is checked: never at 0,0, never without a position, and (max_distance_m) never
+        farther from the vehicle's home than the mission reaches (UploadRefused)."""
+        v = self.vehicle(sysid)
+        check_items(sysid, items, v.home_lat_deg, v.home_lon_deg, max_distance_m)
         request_types = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK")
 
         def for_us(m) -> bool:
             return getattr(m, "mission_type", 0) == mission_type and m.target_system in (0, 255)
 
         last = M.MAVLink_mission_count_message(sysid, 1, len(items), mission_type)
+        last_seq = -1
         retries = 0
         while True:
             fut = self.expect(sysid, request_types, for_us)
@@ -371,11 +378,28 @@ class GroundControl:
             retries = 0
             if msg.get_type() == "MISSION_ACK":
                 if msg.type != M.MAV_MISSION_ACCEPTED:
-                    raise MissionTransferError(sysid, "upload", msg.type)
+                    detail = ""
+                    if 0 <= last_seq < len(items):
+                        entry = M.enums["MAV_CMD"].get(items[last_seq].command)
+                        detail = f"at item {last_seq} ({entry.name if entry else items[last_seq].command})"
+                    raise MissionTransferError(sysid, "upload", msg.type, detail)
                 return
             if not 0 <= msg.seq < len(items):
                 raise MissionTransferError(sysid, "upload", M.MAV_MISSION_INVALID_SEQUENCE, f"asked for {msg.seq}")
+            last_seq = msg.seq
             last = items[msg.seq].wire(msg.seq, sysid, mission_type)
+
+    async def upload_fence(self, sysid: int, vertices_lat_lon: list[tuple[float, float]],
+                           max_distance_m: float | None = None) -> None:
+        """One inclusion polygon as the vehicle's geofence (MAV_MISSION_TYPE_FENCE); the autopilot
+        then acts on a breach itself (PX4: GF_ACTION), link or no link."""
+        n = len(vertices_lat_lon)
+        if n < 3:
+            raise GcsError(f"vehicle {sysid}: a fence polygon needs at least 3 vertices, got {n}")
+        items = [MissionItem(M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, float(lat), float(lon), 0.0,
+                             param1=float(n), param4=0.0, frame=M.MAV_FRAME_GLOBAL)
+                 for lat, lon in vertices_lat_lon]
+        await self.upload_mission(sysid, items, M.MAV_MISSION_TYPE_FENCE, max_distance_m=max_distance_m)
 
     async def download_mission(self, sysid: int, mission_type: int = M.MAV_MISSION_TYPE_MISSION) -> list[MissionItem]:
         count = await self._mission_exchange(
@@ -444,8 +468,9 @@ class GroundControl:
         outcomes: dict[int, Outcome] = {}
         for k, s in enumerate(ids):
             try:
-                await self.set_param(s, "RTL_RETURN_ALT", float(math.ceil(base) + 3.0 + k * layer_m))
-                await self.set_param(s, "RTL_DESCEND_ALT", float(math.ceil(base) + 3.0 + k * layer_m))
+                layer = float(math.ceil(base) + 3.0 + k * layer_m)
+                await self.set_param(s, "RTL_RETURN_ALT", layer, remember=True)
+                await self.set_param(s, "RTL_DESCEND_ALT", layer, remember=True)
             except GcsError as exc:
                 outcomes[s] = Outcome(s, False, str(exc))
         rtl = await self.group([s for s in ids if s not in outcomes], "rtl")

@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .px4 import mode_name
 
 M = mavlink
+PAYLOAD_KINDS = frozenset({"NAMED_VALUE_FLOAT", "STATUSTEXT"})  # kept from a vehicle's other components too
 HEALTH_BITS = {
     "gyro": M.MAV_SYS_STATUS_SENSOR_3D_GYRO,
     "accel": M.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
@@ -85,6 +86,10 @@ class VehicleState:
     mission_reached: int = -1
     statustext: deque = field(default_factory=lambda: deque(maxlen=100))
     payload: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    components: dict[int, float] = field(default_factory=dict)  # other components heard: compid -> last heartbeat
+
+    def has_component(self, compid: int, now_s: float, within_s: float = 5.0) -> bool:
+        return now_s - self.components.get(compid, -math.inf) <= within_s
 
     @property
     def in_air(self) -> bool:
@@ -120,7 +125,8 @@ class FleetState:
         self.clock = clock
         self.vehicles: dict[int, VehicleState] = {}
         self.adsb: dict[int, AdsbTrack] = {}
-        self.listeners: list = []  # callables(sysid, msg) for subscribers
+        self.listeners: list = []  # callables(sysid, msg): messages of the vehicles' autopilots
+        self.component_listeners: list = []  # the same, for messages of every component of a vehicle
 
     def vehicle(self, sysid: int) -> VehicleState | None:
         return self.vehicles.get(sysid)
@@ -131,7 +137,17 @@ class FleetState:
         if kind == "HEARTBEAT" and msg.type == M.MAV_TYPE_GCS:
             return  # another ground station, not a vehicle
         if compid != M.MAV_COMP_ID_AUTOPILOT1 and kind != "ADSB_VEHICLE":
-            return  # cameras, gimbals, companions: not tracked here
+            # Payloads, cameras, companions: not tracked as vehicles, but their readings reach the
+            # subscribers that asked for them, once their vehicle is known.
+            v = self.vehicles.get(sysid)
+            if v is not None:
+                if kind == "HEARTBEAT":
+                    v.components[compid] = self.clock()
+                elif kind in PAYLOAD_KINDS:
+                    getattr(self, "_on_" + kind)(v, msg, self.clock())
+                for listener in list(self.component_listeners):
+                    listener(sysid, msg)
+            return
         v = self.vehicles.get(sysid)
         if v is None:
             if kind != "HEARTBEAT":
@@ -144,6 +160,8 @@ class FleetState:
         if handler is not None:
             handler(v, msg, now)
         for listener in list(self.listeners):
+            listener(sysid, msg)
+        for listener in list(self.component_listeners):
             listener(sysid, msg)
 
     # -- handlers ------------------------------------------------------------------------------

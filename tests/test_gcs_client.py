@@ -8,11 +8,12 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as m
 
-from gcs.errors import CommandError, LinkError, UnknownVehicle
+from gcs.errors import CommandError, LinkError, ParamError, UnknownVehicle
 from gcs.ground_control import GroundControl, MissionItem
 from gcs.links import LinkUrl, SequenceStats
 from gcs.px4 import mode_name, mode_numbers
 from gcs.tlog import read_tlog
+from gcs.upload_checks import UploadRefused
 from tests.sitl import run_sim
 
 
@@ -62,6 +63,16 @@ async def _session(sim, tmp_path):
         assert await gcs.set_param(1, "MIS_TAKEOFF_ALT", 6.0) == pytest.approx(6.0)
         assert await gcs.set_param(1, "COM_OBL_RC_ACT", 4) == 4
         assert await gcs.get_param(1, "COM_OBL_RC_ACT") == 4
+        # A parameter the vehicle does not list is never sent.
+        with pytest.raises(ParamError, match="has no parameter NOT_A_PARAM"):
+            await gcs.set_param(1, "NOT_A_PARAM", 1.0)
+        # A journaled change is put back by restore_params, and only the first old value counts.
+        before = await gcs.get_param(2, "RTL_RETURN_ALT")
+        await gcs.set_param(2, "RTL_RETURN_ALT", before + 7.0, remember=True)
+        await gcs.set_param(2, "RTL_RETURN_ALT", before + 9.0, remember=True)
+        assert await gcs.restore_params(2) == {}
+        assert await gcs.get_param(2, "RTL_RETURN_ALT") == pytest.approx(before)
+        assert gcs.params.journaled(2) == {}
         # A refused command carries its MAV_RESULT.
         with pytest.raises(CommandError) as err:
             await gcs.set_mode(2, "OFFBOARD")
@@ -95,7 +106,12 @@ async def _session(sim, tmp_path):
                              param2=1.0) for k in range(1, 4)]
         items.append(MissionItem(m.MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=4.0, param3=-1.0, param4=0.0,
                                  frame=m.MAV_FRAME_MISSION))
-        await gcs.upload_mission(3, items)
+        # An item at 0,0, or farther from home than the mission reaches, never leaves the GCS.
+        with pytest.raises(UploadRefused, match=r"item 1 \(MAV_CMD_NAV_WAYPOINT\).*0,0"):
+            await gcs.upload_mission(3, [items[0], MissionItem(m.MAV_CMD_NAV_WAYPOINT, 0.0, 0.0, 8.0)])
+        with pytest.raises(UploadRefused, match="beyond the mission's extent of 20 m"):
+            await gcs.upload_mission(3, items, max_distance_m=20.0)
+        await gcs.upload_mission(3, items, max_distance_m=100.0)
         back = await gcs.download_mission(3)
         assert len(back) == len(items)
         for a, b in zip(items, back, strict=True):
@@ -115,7 +131,7 @@ async def _session(sim, tmp_path):
     packets = read_tlog(tlog)
     assert len(packets) > 100
     parser = m.MAVLink(None)
-    kinds = {parser.decode(bytearray(p)).get_type() for _, p in packets[:300]}
+    kinds = {parser.decode(bytearray(p)).get_type() for _, p in packets}
     assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= kinds
     times = [t for t, _ in packets]
     assert times == sorted(times) and not math.isnan(times[0])

@@ -1,0 +1,173 @@
+"""The parameter protocol from the ground station's side: read, set, list, and put back.
+
+Two rules keep a real autopilot's configuration as its owner left it:
+- never send a parameter the component does not have: its list is fetched once (PARAM_REQUEST_LIST,
+  lost entries re-read by index) and every set is checked against it;
+- a set made for a mission is journaled (the value found before the first change) and
+  `restore` writes those values back when the mission is over, since PX4 saves every
+  PARAM_SET to its storage.
+PX4 encodes integers bytewise in the float field (gcs.px4).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .errors import ParamError
+from .px4 import decode_param, encode_param
+
+if TYPE_CHECKING:
+    from .ground_control import GroundControl
+
+M = mavlink
+log = logging.getLogger("gcs.params")
+AUTOPILOT = M.MAV_COMP_ID_AUTOPILOT1
+LIST_QUIET_S = 0.5  # the list stream is over once it is silent this long
+
+
+def _name(raw) -> str:
+    return (raw.decode(errors="replace") if isinstance(raw, bytes | bytearray) else str(raw)).rstrip("\x00")
+
+
+@dataclass
+class ParamList:
+    """Every parameter a component reported: name -> MAV_PARAM_TYPE."""
+
+    types: dict[str, int] = field(default_factory=dict)
+    count: int = 0
+
+
+class Parameters:
+    def __init__(self, gcs: GroundControl):
+        self.gcs = gcs
+        self._lists: dict[tuple[int, int], ParamList] = {}
+        self._list_tasks: dict[tuple[int, int], asyncio.Task] = {}
+        self._journal: dict[tuple[int, int], dict[str, tuple[float | int, int]]] = {}
+
+    # -- reading -----------------------------------------------------------------------------------
+    async def read(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float = 1.0,
+                   retries: int = 3):
+        """The PARAM_VALUE of one parameter (raises ParamError if it never answers)."""
+        for _ in range(retries + 1):
+            fut = self.gcs.expect(sysid, "PARAM_VALUE", lambda p: _name(p.param_id) == name, component=component)
+            self.gcs.send(sysid, M.MAVLink_param_request_read_message(sysid, component, name.encode(), -1))
+            try:
+                return await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+        raise ParamError(f"vehicle {sysid}: parameter {name} unknown or not answering")
+
+    async def get(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float = 1.0,
+                  retries: int = 3) -> float | int:
+        msg = await self.read(sysid, name, component, timeout_s, retries)
+        return decode_param(msg.param_value, msg.param_type)
+
+    async def names(self, sysid: int, component: int = AUTOPILOT, timeout_s: float = 20.0) -> ParamList:
+        """The component's whole parameter list, fetched once and cached (concurrent callers share it)."""
+        key = (sysid, component)
+        if key in self._lists:
+            return self._lists[key]
+        task = self._list_tasks.get(key)
+        if task is None:
+            task = self._list_tasks[key] = asyncio.ensure_future(self._fetch_list(sysid, component, timeout_s))
+        try:
+            result = await asyncio.shield(task)
+        finally:
+            if task.done():
+                self._list_tasks.pop(key, None)
+        self._lists[key] = result
+        return result
+
+    async def has(self, sysid: int, name: str, component: int = AUTOPILOT) -> bool:
+        try:
+            return name in (await self.names(sysid, component)).types
+        except ParamError:
+            return False
+
+    async def _fetch_list(self, sysid: int, component: int, timeout_s: float) -> ParamList:
+        got: dict[int, tuple[str, int]] = {}
+        count = [0]
+        heard = asyncio.Event()
+
+        def on_value(src: int, msg) -> None:
+            if src != sysid or msg.get_type() != "PARAM_VALUE" or msg.get_srcComponent() != component:
+                return
+            count[0] = max(count[0], int(msg.param_count))
+            if 0 <= msg.param_index < 65535:
+                got[int(msg.param_index)] = (_name(msg.param_id), int(msg.param_type))
+            heard.set()
+
+        unsubscribe = self.gcs.subscribe(on_value, all_components=True)
+        deadline = self.gcs.now() + timeout_s
+        try:
+            self.gcs.send(sysid, M.MAVLink_param_request_list_message(sysid, component))
+            while self.gcs.now() < deadline:
+                heard.clear()
+                try:
+                    await asyncio.wait_for(heard.wait(), LIST_QUIET_S)
+                    continue
+                except TimeoutError:
+                    pass
+                missing = [i for i in range(count[0]) if i not in got]
+                if count[0] and not missing:
+                    break
+                if not count[0]:
+                    self.gcs.send(sysid, M.MAVLink_param_request_list_message(sysid, component))
+                for index in missing[:50]:  # re-read what the stream lost, by index
+                    self.gcs.send(sysid, M.MAVLink_param_request_read_message(sysid, component, b"", index))
+            else:
+                raise ParamError(f"vehicle {sysid}: component {component} sent {len(got)} of "
+                                 f"{count[0] or '?'} parameters in {timeout_s:g} s")
+        finally:
+            unsubscribe()
+        return ParamList({n: t for n, t in got.values()}, count[0])
+
+    # -- writing -----------------------------------------------------------------------------------
+    async def set(self, sysid: int, name: str, value: float | int, component: int = AUTOPILOT,
+                  param_type: int | None = None, remember: bool = False, timeout_s: float = 1.0,
+                  retries: int = 3) -> float | int:
+        """Set and confirm from the echo. Refused (ParamError) if the component has no such parameter.
+        remember: journal the value found before the first change, for `restore`."""
+        plist = await self.names(sysid, component)
+        if name not in plist.types:
+            raise ParamError(f"vehicle {sysid}: component {component} has no parameter {name}")
+        param_type = plist.types[name] if param_type is None else param_type
+        journal = self._journal.setdefault((sysid, component), {})
+        if remember and name not in journal:
+            journal[name] = (await self.get(sysid, name, component, timeout_s, retries), param_type)
+        wire = encode_param(value, param_type)
+        for _ in range(retries + 1):
+            fut = self.gcs.expect(sysid, "PARAM_VALUE", lambda p: _name(p.param_id) == name, component=component)
+            self.gcs.send(sysid, M.MAVLink_param_set_message(sysid, component, name.encode(), wire, param_type))
+            try:
+                echo = await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+            got = decode_param(echo.param_value, echo.param_type)
+            if param_type == M.MAV_PARAM_TYPE_REAL32 and not math.isclose(got, float(value), rel_tol=1e-6,
+                                                                          abs_tol=1e-9):
+                raise ParamError(f"vehicle {sysid}: {name} set to {value} but reads back {got}")
+            return got
+        raise ParamError(f"vehicle {sysid}: no echo setting {name}")
+
+    def journaled(self, sysid: int, component: int = AUTOPILOT) -> dict[str, float | int]:
+        return {n: v for n, (v, _t) in self._journal.get((sysid, component), {}).items()}
+
+    async def restore(self, sysid: int, component: int = AUTOPILOT) -> dict[str, str]:
+        """Write back every journaled value; returns name -> error for those that failed (kept journaled)."""
+        journal = self._journal.get((sysid, component), {})
+        failed: dict[str, str] = {}
+        for name, (value, param_type) in list(journal.items()):
+            try:
+                await self.set(sysid, name, value, component, param_type=param_type)
+                del journal[name]
+            except ParamError as exc:
+                failed[name] = str(exc)
+                log.warning("could not restore %s on vehicle %d: %s", name, sysid, exc)
+        return failed
