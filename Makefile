@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 VEHICLES ?= 5
 SPEEDUP ?= 1
 
-.PHONY: run test lint bench-sim clean
+.PHONY: run test test-px4 lint bench-sim clean
 
 # The venv is rebuilt only when pyproject.toml changes, so a second run installs nothing.
 $(STAMP): pyproject.toml
@@ -21,8 +21,14 @@ run: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
+# The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
 test: $(STAMP) lint
-	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+	env -u PX4_SITL_BIN $(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+
+# The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
+test-px4: $(STAMP)
+	@test -n "$(PX4_SITL_BIN)" || { echo "make test-px4: set PX4_SITL_BIN=/path/to/PX4-Autopilot/build/px4_sitl_default/bin/px4"; exit 2; }
+	$(PY) -m pytest -q tests/px4 -rs; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 bench-sim: $(STAMP)
 	$(VENV)/bin/uavcluster bench sim --vehicles 200 --seconds 10 --json

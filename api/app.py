@@ -234,11 +234,15 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
             return
         await ws.accept()
         rate = min(max(rate_hz, 0.2), 20.0)
+        seen = svc.alerts[-1]["seq"] if svc.alerts else 0  # alerts raised from now on
         try:
             while True:
+                fresh = svc.alerts_since(seen)
+                seen = fresh[-1]["seq"] if fresh else seen
                 await ws.send_json({"time_s": svc.gcs.now(), "vehicles": svc.vehicles(),
                                     "missions": [{"id": mid, "progress": run.recorder.fraction}
-                                                 for mid, run in svc.running.items()]})
+                                                 for mid, run in svc.running.items()],
+                                    "alerts": fresh})
                 await asyncio.sleep(1.0 / rate)
         except (WebSocketDisconnect, RuntimeError):
             return

@@ -16,6 +16,7 @@ import logging
 import math
 import multiprocessing
 import time
+from collections import deque
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ ACTIVE = ("queued", "planning", "flying", "evaluating")
 FLUSH_PERIOD_S = 0.5
 TOKEN_CACHE_S = 5.0
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
+RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
 
 
 class ServiceError(Exception):
@@ -109,6 +111,9 @@ class Service:
         self._evaluator: ProcessPoolExecutor | None = None
         self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)
         self._flusher: asyncio.Task | None = None
+        self.alerts: deque[dict] = deque(maxlen=1000)  # watchdog alarms, newest last; `seq` orders them
+        self._alert_seq = 0
+        self._restores: set[asyncio.Task] = set()
 
     # -- lifecycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -121,6 +126,8 @@ class Service:
         await self._off_loop(_warm_up)
 
     async def stop(self) -> None:
+        for task in list(self._restores):
+            task.cancel()
         for run in list(self.running.values()):
             if run.task:
                 run.task.cancel()
@@ -265,7 +272,9 @@ class Service:
                                    time_offset_s=0.0 if last is None else float(last) + 1.0,
                                    phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
                                    resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles,
-                                   safe_return_alt_m=self.safe_return_alt_m())
+                                   safe_return_alt_m=self.safe_return_alt_m(),
+                                   on_alert=lambda alarm: self.alert(mission_id, alarm.sysid, alarm.kind,
+                                                                     alarm.message))
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
         run.task = asyncio.create_task(self._run(run, plan))
@@ -300,6 +309,29 @@ class Service:
             self._set_status(mid, "failed", message=f"internal error: {exc!r}", finished=True)
         finally:
             self.running.pop(mid, None)
+            task = asyncio.create_task(self._restore_after(run))
+            self._restores.add(task)
+            task.add_done_callback(self._restores.discard)
+
+    async def _restore_after(self, run: RunningMission) -> None:
+        """Once the mission's vehicles are down: their fences cleared, their parameters put back."""
+        try:
+            problems = await run.executor.restore(RESTORE_WAIT_S, busy=lambda s: s in self.busy())
+        except GcsError as exc:
+            problems = {0: str(exc)}
+        for sysid, why in problems.items():
+            self.alert(run.mission_id, sysid, "restore", f"vehicle {sysid}: {why}")
+
+    def alert(self, mission_id: int | None, sysid: int, kind: str, message: str) -> None:
+        """An alarm the officer must see: logged, kept for the WebSocket."""
+        self._alert_seq += 1
+        entry = {"seq": self._alert_seq, "time": utcnow().isoformat(), "mission_id": mission_id,
+                 "vehicle": sysid, "kind": kind, "message": message}
+        self.alerts.append(entry)
+        log.warning("alert (mission %s): %s", mission_id, message)
+
+    def alerts_since(self, seq: int) -> list[dict]:
+        return [a for a in self.alerts if a["seq"] > seq]
 
     async def _off_loop(self, fn, *args):
         """Run pure evaluation in a worker process: map fitting and PNG rendering take hundreds of

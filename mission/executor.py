@@ -2,6 +2,9 @@
 
 Survey and sampling legs are uploaded as PX4 missions and flown in AUTO.MISSION: the vehicles
 carry on if the service goes away, and the recorder learns progress from MISSION_CURRENT.
+Before they fly, every vehicle gets a geofence and its mission settings (mission.preflight); a
+progress watchdog (mission.watchdog) stops a vehicle that is not doing its mission and fails the
+mission with the reason. Readings come from each vehicle's payload component.
 Patrols fly in formation under the central consensus law with the safety filter
 (gcs.formation_flight), along the plan's route at the requested speed.
 
@@ -25,21 +28,19 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.cli import formation_for
 from gcs.control.barrier import Obstacles
 from gcs.control.consensus import Leader, Limits
-from gcs.errors import GcsError, ParamError
+from gcs.errors import GcsError
 from gcs.formation_flight import FormationFlight, FormationPlan
 from gcs.frames import FleetFrame
-from gcs.ground_control import GroundControl
+from gcs.ground_control import GroundControl, MissionItem
 
 from .errors import MissionError
-from .plan import MissionPlan, VehicleLeg
+from .plan import REL_ALT, MissionPlan, VehicleLeg
+from .preflight import VehicleSetup
+from .watchdog import Alarm, ItemTarget, ProgressWatchdog
 
 M = mavlink
 log = logging.getLogger("mission")
 WATER_INDICATORS = ("pH", "COD", "TP", "NH3N", "DO")
-# Emulator-only parameters that select the simulated world's phase/period; a real vehicle lacks
-# them and the lookup simply fails (its sensors measure the real world).
-SIM_PHASE_PARAM = {"before": ("SIM_PM25_PHASE", 0), "after": ("SIM_PM25_PHASE", 1)}
-SIM_PERIOD_PARAM = {"flood": ("SIM_WATER_PERIOD", 0), "normal": ("SIM_WATER_PERIOD", 1), "dry": ("SIM_WATER_PERIOD", 2)}
 TRACK_PERIOD_S = 0.5
 PATROL_RADIUS_M = 1.5
 
@@ -71,7 +72,8 @@ class MissionExecutor:
     def __init__(self, gcs: GroundControl, plan: MissionPlan, recorder: Recorder, *, time_scale: float = 1.0,
                  phase: str | None = None, period: str | None = None,
                  resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None,
-                 obstacles: Obstacles | None = None, time_offset_s: float = 0.0, safe_return_alt_m: float = 0.0):
+                 obstacles: Obstacles | None = None, time_offset_s: float = 0.0, safe_return_alt_m: float = 0.0,
+                 on_alert: Callable[[Alarm], None] | None = None):
         self.gcs, self.plan, self.recorder = gcs, plan, recorder
         self.frame: FleetFrame = plan.frame
         self.time_scale = max(time_scale, 1e-3)
@@ -88,6 +90,9 @@ class MissionExecutor:
         self._flight: FormationFlight | None = None
         self._t0 = gcs.now()
         self._time_offset_s = time_offset_s  # a resumed run continues the clock after the samples already stored
+        self.setup = VehicleSetup(gcs, plan, self.frame)
+        self.watchdog = ProgressWatchdog()
+        self.on_alert = on_alert
 
     # -- common -----------------------------------------------------------------------------------
     def mission_time_s(self) -> float:
@@ -100,25 +105,10 @@ class MissionExecutor:
             self._origins[sysid] = self.frame.vehicle_origin(v)
         return self._origins[sysid] + v.pos_ned_m
 
-    async def _sim_hooks(self) -> None:
-        hooks = []
-        if self.phase in SIM_PHASE_PARAM:
-            hooks.append(SIM_PHASE_PARAM[self.phase])
-        if self.period in SIM_PERIOD_PARAM:
-            hooks.append(SIM_PERIOD_PARAM[self.period])
-        for sysid in self.plan.sysids:
-            for name, value in hooks:
-                with contextlib.suppress(ParamError, GcsError):
-                    await self.gcs.set_param(sysid, name, value, retries=1)
-
-    async def _set_rtl_layers(self) -> None:
-        async def one(leg: VehicleLeg) -> None:
-            await self.gcs.set_param(leg.sysid, "RTL_RETURN_ALT", float(leg.transit_alt_m))
-            await self.gcs.set_param(leg.sysid, "RTL_DESCEND_ALT", float(leg.transit_alt_m))
-        await asyncio.gather(*(one(leg) for leg in self.plan.legs))
-
     def _on_message(self, sysid: int, msg) -> None:
-        if sysid not in self.plan.sysids or msg.get_type() != "NAMED_VALUE_FLOAT":
+        """Readings from the vehicle's payload component (any component but the autopilot's)."""
+        if (sysid not in self.plan.sysids or msg.get_type() != "NAMED_VALUE_FLOAT"
+                or msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1):
             return
         name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name.decode().rstrip("\x00")
         try:
@@ -150,11 +140,30 @@ class MissionExecutor:
         return 0 <= wp[v.mission_seq] < len(leg.waypoints_ne) and wp[v.mission_seq - 1] >= 0
 
     # -- survey and sampling legs (AUTO.MISSION) ----------------------------------------------------
+    def _position(self, sysid: int) -> np.ndarray:
+        """Fleet-frame north, east and altitude above home."""
+        p = self._fleet_pos(sysid)
+        rel = self.gcs.vehicle(sysid).relative_alt_m
+        return np.array([p[0], p[1], -p[2] if math.isnan(rel) else rel])
+
+    def _targets(self, items: list[MissionItem]) -> list[ItemTarget | None]:
+        out: list[ItemTarget | None] = []
+        for it in items:
+            if it.frame != REL_ALT or math.isnan(it.lat_deg) or it.command == M.MAV_CMD_DO_CHANGE_SPEED:
+                out.append(None)
+                continue
+            n, e, _ = np.atleast_1d(self.frame.ned(it.lat_deg, it.lon_deg, self.frame.alt_m))
+            hold = it.param1 if it.command == M.MAV_CMD_NAV_LOITER_TIME else 0.0
+            out.append(ItemTarget(float(n), float(e), float(it.alt_m), float(hold)))
+        return out
+
     async def _upload_and_start(self, legs: list[VehicleLeg]) -> None:
         async def one(leg: VehicleLeg) -> None:
             first = self.resume_from.get(leg.sysid, 0)
-            items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first)
-            await self.gcs.upload_mission(leg.sysid, items)
+            here = self._position(leg.sysid)
+            items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
+            await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
+            self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
             v = self.gcs.vehicle(leg.sysid)
             if not v.armed:
                 await self.gcs.arm(leg.sysid)
@@ -162,8 +171,24 @@ class MissionExecutor:
         results = await asyncio.gather(*(one(leg) for leg in legs), return_exceptions=True)
         bad = {leg.sysid: str(r) for leg, r in zip(legs, results, strict=True) if isinstance(r, BaseException)}
         if bad:
-            why = ", ".join(f"vehicle {s}: {e}" for s, e in bad.items())
-            raise MissionError(f"could not start the mission on {why}")
+            # The errors already name their vehicle ("vehicle 2: ..."): no second prefix.
+            raise MissionError(f"could not start the mission: {'; '.join(bad.values())}")
+
+    def _fence_reported(self, sysid: int) -> bool:
+        """The autopilot said 'geofence' since the run started (PX4 announces every breach)."""
+        start = self._t0
+        return any(t >= start and "fence" in str(text).lower() for t, _sev, text in self.gcs.vehicle(sysid).statustext)
+
+    async def _recall(self, alarm: Alarm) -> None:
+        """Stop the vehicle where it is, then bring it home on its own layer."""
+        log.warning("mission watchdog: %s", alarm.message)
+        if self.on_alert is not None:
+            self.on_alert(alarm)
+        s = alarm.sysid
+        with contextlib.suppress(GcsError):
+            await self.gcs.hold(s)
+        with contextlib.suppress(GcsError):
+            await self.gcs.rtl(s)  # RTL_RETURN_ALT is this vehicle's layer (set in preflight)
 
     async def _watch_legs(self, legs: list[VehicleLeg]) -> RunOutcome:
         outcome = RunOutcome()
@@ -177,6 +202,13 @@ class MissionExecutor:
             for s, leg in list(active.items()):
                 v = self.gcs.vehicle(s)
                 wp = self._item_to_wp[s]
+                if v.mode == "MISSION" or self._fence_reported(s):
+                    with contextlib.suppress(GcsError):
+                        alarm = self.watchdog.update(s, self.mission_time_s(), v.mission_seq, self._position(s),
+                                                     fence_breach_reported=self._fence_reported(s))
+                        if alarm is not None:
+                            await self._recall(alarm)
+                            raise MissionError(f"{alarm.message}; it was stopped and sent home")
                 if v.mode == "MISSION" and 0 <= v.mission_seq < len(wp):
                     done_wp = max(wp[v.mission_seq], 0)  # the waypoint it flies towards: those before are done
                     if done_wp > self.reached.get(s, 0):
@@ -186,6 +218,7 @@ class MissionExecutor:
                         v.mode in ("RTL", "LAND") and v.mission_seq >= len(wp) - 1):
                     self.reached[s] = len(leg.waypoints_ne)
                     outcome.completed.append(s)
+                    self.watchdog.forget(s)
                     del active[s]
                 elif v.mode == "EMERGENCY" or (self.gcs.now() - v.last_heard_s) > 10.0:
                     silent = self.gcs.now() - v.last_heard_s
@@ -198,9 +231,13 @@ class MissionExecutor:
             self.recorder.progress(done / max(total_wp, 1), {str(k): v for k, v in self.reached.items()})
         return outcome
 
+    async def _prepare(self) -> None:
+        self.setup.build_fence({s: self._position(s) for s in self.plan.sysids})
+        self.watchdog.fence_ne = self.setup.fence_ne
+        await self.setup.prepare(self.plan.legs, {"phase": self.phase, "period": self.period})
+
     async def _fly_legs(self) -> RunOutcome:
-        await self._sim_hooks()
-        await self._set_rtl_layers()
+        await self._prepare()
         legs = [leg for leg in self.plan.legs if self.resume_from.get(leg.sysid, 0) < len(leg.waypoints_ne)]
         await self._upload_and_start(legs)
         if self.on_flying:
@@ -232,7 +269,7 @@ class MissionExecutor:
         extra = self.plan.extra
         alt = self.plan.legs[0].work_alt_m
         speed = self.plan.legs[0].speed_mps
-        await self._set_rtl_layers()
+        await self._prepare()
         airborne = [s for s in ids if self.gcs.vehicle(s).in_air]
         results = await asyncio.gather(*(self.gcs.arm_and_takeoff(leg.sysid, leg.transit_alt_m)
                                          for leg in self.plan.legs if leg.sysid not in airborne),
@@ -298,7 +335,7 @@ class MissionExecutor:
 
     # -- entry points -------------------------------------------------------------------------------
     async def run(self) -> RunOutcome:
-        self._unsubscribe = self.gcs.subscribe(self._on_message)
+        self._unsubscribe = self.gcs.subscribe(self._on_message, all_components=True)
         try:
             if self.plan.kind == "patrol":
                 return await self._fly_patrol()
@@ -306,6 +343,10 @@ class MissionExecutor:
         finally:
             if self._unsubscribe:
                 self._unsubscribe()
+
+    async def restore(self, timeout_s: float, busy=lambda s: False) -> dict[int, str]:
+        """After the vehicles have landed: clear their fences, put back the parameters the mission set."""
+        return await self.setup.restore(self.plan.sysids, timeout_s, busy)
 
     async def abort(self) -> None:
         """Bring the cluster home on its altitude layers (the caller cancels run())."""

@@ -1,10 +1,18 @@
 """What each UAV flies: a leg per vehicle, turned into MAVLink mission items or a QGroundControl plan.
 
 A leg is flown in the fleet frame (north/east metres from the fleet origin). Every vehicle takes
-off and transits on its own altitude layer (so transit legs from the spawn line to the work area
-never share an altitude), descends to the work altitude at the start of its path, works the
-path, and returns on its layer. Water legs hover over each site and trigger the sampler
-(MAV_CMD_USER_1, param1 = hover seconds).
+off where it stands and transits on its own altitude layer (so transit legs from the spawn line
+to the work area never share an altitude), descends to the work altitude at the start of its
+path, works the path, returns on its layer to above its home and lands there.
+
+Every item that flies somewhere carries a real position: PX4 takes latitude/longitude 0,0
+literally, so a takeoff "here" is written at the vehicle's own position, never at 0,0.
+
+Water legs stop over each site with a NAV_LOITER_TIME (param1 = hover seconds), which stock
+PX4 flies: the autopilot holds the UAV over the site while the sampler, a payload component of
+the same system, fills its bottle when the autopilot reports the item reached
+(MISSION_ITEM_REACHED) and sends its readings as NAMED_VALUE_FLOAT. No custom MAV_CMD is needed,
+so PX4 accepts the mission unchanged.
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ from gcs.frames import FleetFrame
 from gcs.ground_control import MissionItem
 
 M = mavlink
-CMD_SAMPLE_WATER = M.MAV_CMD_USER_1
+CMD_SAMPLE_SITE = M.MAV_CMD_NAV_LOITER_TIME  # hover over a site while the payload samples
 LAYER_M = 4.0  # vertical spacing of transit layers
 SAMPLE_ACCEPTANCE_M = 1.0  # the sampler hangs below the UAV: sites are a few metres across
 REL_ALT = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
@@ -37,18 +45,29 @@ class VehicleLeg:
     hover_s: float = 0.0
     transit_in: list[list[float]] = field(default_factory=list)  # detour points to the path start (transit alt)
     transit_out: list[list[float]] = field(default_factory=list)  # detour points from the path end towards home
+    home_ne: list[float] = field(default_factory=list)  # the vehicle's home (fleet frame) when planned
 
-    def items(self, frame: FleetFrame, first_waypoint: int = 0) -> list[MissionItem]:
+    def items(self, frame: FleetFrame, first_waypoint: int = 0, start_ne=None) -> list[MissionItem]:
         """Mission items; first_waypoint > 0 resumes a leg at that waypoint."""
-        return self.build(frame, first_waypoint)[0]
+        return self.build(frame, first_waypoint, start_ne)[0]
 
-    def build(self, frame: FleetFrame, first_waypoint: int = 0) -> tuple[list[MissionItem], list[int]]:
+    def build(self, frame: FleetFrame, first_waypoint: int = 0, start_ne=None
+              ) -> tuple[list[MissionItem], list[int]]:
         """Mission items, and per item the leg waypoint it works towards (-1: takeoff and transit out;
-        len(waypoints): transit home after the work)."""
+        len(waypoints): transit home after the work).
+
+        start_ne: where the vehicle is now (fleet frame), where its takeoff item is written; the
+        home it was planned from otherwise. A leg with neither is refused: it would take off at 0,0."""
         wp = np.asarray(self.waypoints_ne, dtype=float).reshape(-1, 2)[first_waypoint:]
         lat, lon = self._geodetic(frame, wp)
         sample = dict(zip(self.sample_at, self.site_ids, strict=True))
-        items = [MissionItem(M.MAV_CMD_NAV_TAKEOFF, math.nan, math.nan, self.transit_alt_m, frame=REL_ALT),
+        start = start_ne if start_ne is not None else (self.home_ne or None)
+        if start is None or not np.all(np.isfinite(np.asarray(start, dtype=float)[:2])):
+            raise ValueError(f"vehicle {self.sysid}: no position to write the takeoff at (neither where it is "
+                             "nor its home is known)")
+        t_lat, t_lon = self._geodetic(frame, np.asarray(start, dtype=float)[:2].reshape(1, 2))
+        items = [MissionItem(M.MAV_CMD_NAV_TAKEOFF, float(t_lat[0]), float(t_lon[0]), self.transit_alt_m,
+                             frame=REL_ALT),
                  MissionItem(M.MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=self.speed_mps, param3=-1.0,
                              frame=M.MAV_FRAME_MISSION)]
         index = [-1, -1]
@@ -71,16 +90,32 @@ class VehicleLeg:
                                      frame=REL_ALT))
             index.append(k + first_waypoint)
             if k + first_waypoint in sample:
-                items.append(MissionItem(CMD_SAMPLE_WATER, param1=self.hover_s, frame=M.MAV_FRAME_MISSION))
+                items.append(MissionItem(CMD_SAMPLE_SITE, lat[k], lon[k], self.work_alt_m,
+                                         param1=max(self.hover_s, 1.0), frame=REL_ALT))
                 index.append(k + first_waypoint)
         done = len(self.waypoints_ne)
         if len(wp) and self.transit_out:
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[-1], lon[-1], self.transit_alt_m, frame=REL_ALT))
             index.append(done)
             transit(self.transit_out, done)
-        items.append(MissionItem(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, frame=M.MAV_FRAME_MISSION))
-        index.append(done)
+        if self.home_ne:
+            # Home on the vehicle's own layer, then land there: no RTL, so the vehicle's
+            # RTL_RETURN_ALT is not needed (nor changed) for a mission that ends as planned.
+            h_lat, h_lon = self._geodetic(frame, np.asarray(self.home_ne, dtype=float)[:2].reshape(1, 2))
+            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, float(h_lat[0]), float(h_lon[0]), self.transit_alt_m,
+                                     frame=REL_ALT))
+            items.append(MissionItem(M.MAV_CMD_NAV_LAND, float(h_lat[0]), float(h_lon[0]), 0.0, frame=REL_ALT))
+            index += [done, done]
+        else:  # a plan stored before homes were recorded
+            items.append(MissionItem(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, frame=M.MAV_FRAME_MISSION))
+            index.append(done)
         return items, index
+
+    def points_ne(self) -> np.ndarray:
+        """Every horizontal point the leg flies over or from (home, transits, work path)."""
+        parts = [self.home_ne[:2]] if self.home_ne else []
+        parts += list(self.transit_in) + list(self.waypoints_ne) + list(self.transit_out)
+        return np.asarray(parts, dtype=float).reshape(-1, 2)
 
     @staticmethod
     def _geodetic(frame: FleetFrame, wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,7 +161,7 @@ def assign_layers(sysids: list[int], work_alt_m: float) -> dict[int, float]:
 def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float] | None = None) -> dict:
     """A QGroundControl .plan file (JSON) of one vehicle's leg, PX4 multicopter."""
     items = []
-    for k, it in enumerate(leg.items(frame)):
+    for k, it in enumerate(leg.items(frame, start_ne=leg.home_ne or [0.0, 0.0])):
         lat = None if math.isnan(it.lat_deg) else it.lat_deg
         lon = None if math.isnan(it.lon_deg) else it.lon_deg
         alt = None if math.isnan(it.alt_m) else it.alt_m
@@ -135,6 +170,9 @@ def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float
         items.append({"type": "SimpleItem", "autoContinue": True, "command": int(it.command), "doJumpId": k + 1,
                       "frame": int(it.frame), "params": params, "Altitude": alt, "AltitudeMode": 1,
                       "AMSLAltAboveTerrain": None})
+    if home is None and leg.home_ne:
+        h_lat, h_lon, _ = frame.geodetic(np.array([*leg.home_ne[:2], 0.0]))
+        home = (float(h_lat[0]), float(h_lon[0]), frame.alt_m)
     home = home or (frame.lat_deg, frame.lon_deg, frame.alt_m)
     return {"fileType": "Plan", "version": 1, "groundStation": "uav-cluster",
             "mission": {"version": 2, "firmwareType": M.MAV_AUTOPILOT_PX4, "vehicleType": M.MAV_TYPE_QUADROTOR,

@@ -211,6 +211,8 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
     and the whole flight is then checked against the map (the work paths themselves are not moved)."""
     plan, starts = _plan(spec, view, frame, limits)
     homes = _homes(plan.sysids, view, frame)
+    for leg in plan.legs:
+        leg.home_ne = [float(x) for x in homes[leg.sysid]]
     _add_detours(plan, starts, homes, limits)
     check_obstacle_clearance(plan, starts, limits, homes)
     return plan

@@ -14,8 +14,9 @@ from pymavlink.dialects.v20 import common as M
 from gcs.control.barrier import Obstacles
 from gcs.frames import FleetFrame
 from gcs.state import VehicleState
+from gcs.upload_checks import check_items, has_position
 from mission.errors import MissionValidationError
-from mission.plan import MissionPlan, qgc_plan
+from mission.plan import MissionPlan, VehicleLeg, qgc_plan
 from mission.planner import FleetView, MissionLimits, _segment_distance, detour, plan_mission
 from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
@@ -56,7 +57,11 @@ def test_dust_plan_covers_area_with_one_leg_per_vehicle():
     assert len(set(alts)) == 3 and min(alts) > plan.legs[0].work_alt_m  # own transit layers above the work
     for leg in plan.legs:
         items, index = leg.build(FRAME)
-        assert items[0].command == M.MAV_CMD_NAV_TAKEOFF and items[-1].command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+        assert items[0].command == M.MAV_CMD_NAV_TAKEOFF and items[-1].command == M.MAV_CMD_NAV_LAND
+        home = FRAME.geodetic(np.array([*leg.home_ne, 0.0]))
+        for it in (items[0], items[-2], items[-1]):  # takeoff at home, then back above home, land there
+            assert (it.lat_deg, it.lon_deg) == pytest.approx((float(home[0][0]), float(home[1][0])), abs=1e-9)
+        assert items[-2].command == M.MAV_CMD_NAV_WAYPOINT and items[-2].alt_m == leg.transit_alt_m
         assert len(items) == len(index)
         work = [i for i, (it, k) in enumerate(zip(items, index, strict=True)) if k >= 0 and
                 it.command == M.MAV_CMD_NAV_WAYPOINT and k < len(leg.waypoints_ne)]
@@ -73,13 +78,19 @@ def test_water_plan_samples_every_site_once_and_exactly():
     assert sorted(s for leg in plan.legs for s in leg.site_ids) == [7, 8, 9, 10]
     for leg in plan.legs:
         items = leg.items(FRAME)
-        samples = [k for k, it in enumerate(items) if it.command == M.MAV_CMD_USER_1]
+        assert not any(it.command == M.MAV_CMD_USER_1 for it in items), "stock PX4 refuses custom commands"
+        samples = [k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME]
         assert len(samples) == len(leg.site_ids) and all(items[k].param1 == 4 for k in samples)
         assert all(items[k - 1].command == M.MAV_CMD_NAV_WAYPOINT and items[k - 1].param2 == 1.0 for k in samples)
+        # the hover is over the site itself
+        assert all((items[k].lat_deg, items[k].lon_deg) == (items[k - 1].lat_deg, items[k - 1].lon_deg)
+                   for k in samples)
     # resuming at waypoint 1 skips the first site and keeps the rest
     leg = max(plan.legs, key=lambda x: len(x.site_ids))
-    resumed = leg.items(FRAME, first_waypoint=1)
-    assert sum(it.command == M.MAV_CMD_USER_1 for it in resumed) == len(leg.site_ids) - 1
+    resumed = leg.items(FRAME, first_waypoint=1, start_ne=[5.0, 5.0])
+    assert sum(it.command == M.MAV_CMD_NAV_LOITER_TIME for it in resumed) == len(leg.site_ids) - 1
+    here = FRAME.geodetic(np.array([5.0, 5.0, 0.0]))
+    assert (resumed[0].lat_deg, resumed[0].lon_deg) == pytest.approx((float(here[0][0]), float(here[1][0])))
 
 
 @pytest.mark.parametrize(("fleet", "spec", "message"), [
@@ -153,7 +164,26 @@ def test_water_route_detours_between_sites_and_keeps_sample_indices():
     samples = [leg.waypoints_ne[k] for k in leg.sample_at]
     assert sorted(round(p[1]) for p in samples) == [-10, 60] and all(round(p[0]) == -100 for p in samples)
     items = leg.items(FRAME)
-    assert sum(it.command == M.MAV_CMD_USER_1 for it in items) == 2
+    assert sum(it.command == M.MAV_CMD_NAV_LOITER_TIME for it in items) == 2
+
+
+def test_no_item_of_any_plan_flies_to_null_island():
+    sites = {"type": "MultiPoint", "coordinates": [lonlat(-30, 10), lonlat(20, 50)]}
+    for spec in (DustSpec(vehicles=3, area=polygon(-90, 0, 0, 60), spacing_m=20), WaterSpec(vehicles=2, sites=sites)):
+        plan = plan_mission(spec, view(), FRAME)
+        for leg in plan.legs:
+            items = leg.items(FRAME)
+            check_items(leg.sysid, items, HOME[0], HOME[1], 1000.0)  # raises on any 0,0 or far item
+            positioned = [it for it in items if has_position(it.command)]
+            assert positioned and all(math.isfinite(it.lat_deg) and abs(it.lat_deg) > 1 for it in positioned)
+
+
+def test_a_leg_without_a_home_or_a_position_is_not_built():
+    leg = VehicleLeg(1, [[10.0, 0.0]], 20.0, 24.0, 5.0)
+    with pytest.raises(ValueError, match="no position to write the takeoff at"):
+        leg.items(FRAME)
+    items = leg.items(FRAME, start_ne=[1.0, 2.0])
+    assert items[-1].command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH  # a plan stored before homes: RTL as before
 
 
 def test_return_leg_is_checked_to_home_not_to_where_the_vehicle_is():

@@ -1,0 +1,135 @@
+"""What a mission sets on its vehicles before they fly, and puts back after they land.
+
+- A geofence on every vehicle (an inclusion polygon around everything the mission flies over,
+  FENCE_MARGIN_M wide, and GF_MAX_VER_DIST as the altitude ceiling): the autopilot stops a
+  fly-away itself, with or without the link.
+- RTL layers (RTL_RETURN_ALT, RTL_DESCEND_ALT) so an unplanned return keeps the vehicles on
+  separate altitudes.
+- The payload component's settings (PM2.5 phase, water period), only where the payload
+  component exists and lists them.
+
+Every parameter is written only if the component lists it, and journaled: `restore` writes the
+values found before the mission back once the vehicle has landed and disarmed, and clears the
+fence, so the autopilot's configuration is left as its owner set it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.errors import GcsError
+from gcs.frames import FleetFrame
+from gcs.geofence import fence_polygon
+from gcs.ground_control import GroundControl
+from gcs.upload_checks import distance_m
+
+from .plan import MissionPlan, VehicleLeg
+
+M = mavlink
+log = logging.getLogger("mission")
+PAYLOAD = M.MAV_COMP_ID_ONBOARD_COMPUTER  # the payload computer beside the autopilot
+FENCE_MARGIN_M = 30.0
+CEILING_MARGIN_M = 15.0
+# Mission field -> (payload parameter, value). The payload's own settings, not the autopilot's.
+PAYLOAD_PARAMS = {
+    ("phase", "before"): ("PLD_PM25_PHASE", 0), ("phase", "after"): ("PLD_PM25_PHASE", 1),
+    ("period", "flood"): ("PLD_WATER_PERIOD", 0), ("period", "normal"): ("PLD_WATER_PERIOD", 1),
+    ("period", "dry"): ("PLD_WATER_PERIOD", 2),
+}
+
+
+class VehicleSetup:
+    def __init__(self, gcs: GroundControl, plan: MissionPlan, frame: FleetFrame):
+        self.gcs, self.plan, self.frame = gcs, plan, frame
+        self.fence_ne: np.ndarray | None = None
+
+    def build_fence(self, current_ne: dict[int, np.ndarray]) -> np.ndarray:
+        """The fence polygon (fleet frame) around every leg, every home and where each vehicle is now."""
+        pts = [leg.points_ne() for leg in self.plan.legs] + [np.asarray(p, dtype=float)[:2].reshape(1, 2)
+                                                              for p in current_ne.values()]
+        self.fence_ne = fence_polygon(np.vstack(pts), FENCE_MARGIN_M)
+        return self.fence_ne
+
+    def extent_m(self, sysid: int) -> float:
+        """How far from this vehicle's home any item may lie: the fence's farthest corner."""
+        v = self.gcs.vehicle(sysid)
+        lat, lon = self._fence_lat_lon()
+        return max(distance_m(v.home_lat_deg, v.home_lon_deg, a, b) for a, b in zip(lat, lon, strict=True)) + 1.0
+
+    def _fence_lat_lon(self) -> tuple[np.ndarray, np.ndarray]:
+        assert self.fence_ne is not None, "build_fence first"
+        lat, lon, _ = self.frame.geodetic(np.column_stack([self.fence_ne, np.zeros(len(self.fence_ne))]))
+        return np.atleast_1d(lat), np.atleast_1d(lon)
+
+    async def prepare(self, legs: list[VehicleLeg], settings: dict[str, str | None]) -> None:
+        """Fence, ceiling, RTL layers and payload settings on every vehicle, concurrently."""
+        lat, lon = self._fence_lat_lon()
+        vertices = [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)]
+        ceiling = max(leg.transit_alt_m for leg in self.plan.legs) + CEILING_MARGIN_M
+
+        async def one(leg: VehicleLeg) -> None:
+            s = leg.sysid
+            await self.gcs.upload_fence(s, vertices, max_distance_m=self.extent_m(s))
+            await self._set_if_listed(s, "GF_MAX_VER_DIST", float(ceiling))
+            await self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m))
+            await self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m))
+            await self._configure_payload(s, settings)
+
+        results = await asyncio.gather(*(one(leg) for leg in legs), return_exceptions=True)
+        bad = [r for r in results if isinstance(r, BaseException)]
+        if bad:
+            raise bad[0]
+
+    async def _set_if_listed(self, sysid: int, name: str, value: float | int, component: int = 1) -> bool:
+        if not await self.gcs.params.has(sysid, name, component):
+            log.info("vehicle %d component %d has no %s: left alone", sysid, component, name)
+            return False
+        await self.gcs.set_param(sysid, name, value, component=component, remember=True)
+        return True
+
+    async def _configure_payload(self, sysid: int, settings: dict[str, str | None]) -> None:
+        wanted = [PAYLOAD_PARAMS[(k, v)] for k, v in settings.items() if (k, v) in PAYLOAD_PARAMS]
+        if not wanted:
+            return
+        v = self.gcs.vehicle(sysid)
+        if not v.has_component(PAYLOAD, self.gcs.now()):
+            log.warning("vehicle %d: no payload component heard; its sensor settings are left as they are", sysid)
+            return
+        for name, value in wanted:
+            await self._set_if_listed(sysid, name, value, component=PAYLOAD)
+
+    async def restore(self, sysids: list[int], timeout_s: float, busy=lambda s: False) -> dict[int, str]:
+        """Once each vehicle is on the ground and disarmed (or the wait runs out): clear its fence and
+        put back every parameter the mission changed. Returns sysid -> what could not be restored."""
+        problems: dict[int, str] = {}
+
+        async def one(s: int) -> None:
+            deadline = self.gcs.now() + timeout_s
+            while self.gcs.now() < deadline:
+                v = self.gcs.state.vehicle(s)
+                if v is None or (not v.armed and not v.in_air):
+                    break
+                await asyncio.sleep(0.5)
+            else:
+                problems[s] = f"still flying after {timeout_s:.0f} s: fence and parameters left in place"
+                return
+            if busy(s):
+                return  # another mission took it over; that mission's restore puts things back
+            failed = {}
+            with contextlib.suppress(GcsError):
+                await self.gcs.clear_mission(s, M.MAV_MISSION_TYPE_FENCE)
+            for component in (1, PAYLOAD):
+                failed.update(await self.gcs.restore_params(s, component))
+            if failed:
+                problems[s] = "; ".join(failed.values())
+
+        await asyncio.gather(*(one(s) for s in sysids))
+        for s, why in problems.items():
+            log.warning("vehicle %d: %s", s, why)
+        return problems
+
