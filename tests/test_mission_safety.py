@@ -1,0 +1,105 @@
+"""The mission's safety nets as pure functions: the uploader's item checks, the fence polygon and
+the progress watchdog."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as M
+
+from gcs.geofence import contains, fence_polygon, signed_distance_m
+from gcs.ground_control import MissionItem
+from gcs.upload_checks import UploadRefused, check_items
+from mission.watchdog import ItemTarget, ProgressWatchdog, WatchdogLimits
+
+HOME = (30.2741, 120.1551)
+
+
+def wp(lat, lon):
+    return MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat, lon, 10.0)
+
+
+def test_items_at_null_island_without_a_position_or_too_far_are_refused_with_the_item():
+    near = wp(HOME[0] + 1e-4, HOME[1])
+    speed = MissionItem(M.MAV_CMD_DO_CHANGE_SPEED, param2=5.0, frame=M.MAV_FRAME_MISSION)  # 0,0 is fine here
+    check_items(1, [near, speed], *HOME, 100.0)
+    takeoff_here = MissionItem(M.MAV_CMD_NAV_TAKEOFF, math.nan, math.nan, 10.0)
+    with pytest.raises(UploadRefused, match=r"item 0 \(MAV_CMD_NAV_TAKEOFF\).*no position"):
+        check_items(1, [takeoff_here, near], *HOME, None)
+    with pytest.raises(UploadRefused, match=r"vehicle 3: mission item 1 \(MAV_CMD_NAV_TAKEOFF\).*0,0"):
+        check_items(3, [speed, MissionItem(M.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 10.0)], *HOME, None)
+    with pytest.raises(UploadRefused, match=r"item 1 .* 111 m from home, beyond the mission's extent of 100 m"):
+        check_items(1, [near, wp(HOME[0] + 1e-3, HOME[1])], *HOME, 100.0)
+    fence_vertex = MissionItem(M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0.0, 0.0, 0.0, param1=3)
+    with pytest.raises(UploadRefused, match="0,0"):
+        check_items(1, [fence_vertex], *HOME, None)
+
+
+@settings(max_examples=60)
+@given(pts=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=1, max_size=30),
+       margin=st.floats(1.0, 50.0))
+def test_the_fence_keeps_every_planned_point_at_least_its_margin_inside(pts, margin):
+    poly = fence_polygon(np.array(pts), margin)
+    assert len(poly) >= 3
+    for p in pts:
+        assert signed_distance_m(poly, np.array(p)) >= margin - 1e-6
+    # and it is not needlessly large: the farthest vertex is within margin/cos(22.5°) of some point
+    far = max(min(math.dist(v, p) for p in pts) for v in poly)
+    assert far <= margin / math.cos(math.pi / 8) + 1e-6
+
+
+def test_signed_distance_and_containment_of_a_square():
+    square = np.array([[0.0, 0.0], [0.0, 10.0], [10.0, 10.0], [10.0, 0.0]])
+    assert contains(square, (5.0, 5.0)) and not contains(square, (15.0, 5.0))
+    assert signed_distance_m(square, np.array([5.0, 2.0])) == pytest.approx(2.0)
+    assert signed_distance_m(square, np.array([13.0, 5.0])) == pytest.approx(-3.0)
+
+
+def _watchdog(**limits):
+    fence = np.array([[-100.0, -100.0], [-100.0, 100.0], [100.0, 100.0], [100.0, -100.0]])
+    dog = ProgressWatchdog(fence_ne=fence, limits=WatchdogLimits(**limits))
+    targets = [ItemTarget(0.0, 0.0, 10.0), None, ItemTarget(50.0, 0.0, 10.0), ItemTarget(50.0, 50.0, 10.0, 4.0)]
+    dog.watch(1, targets, 5.0, np.array([0.0, 0.0, 0.0]))
+    return dog
+
+
+def test_a_vehicle_doing_its_mission_raises_no_alarm():
+    dog = _watchdog()
+    t = 0.0
+    for seq, path in ((0, [(0, 0, h) for h in range(0, 11)]), (2, [(n, 0, 10) for n in range(0, 51, 5)]),
+                      (3, [(50, e, 10) for e in range(0, 51, 5)])):
+        for p in path:
+            t += 1.0
+            assert dog.update(1, t, seq, np.array(p, dtype=float)) is None
+
+
+def test_a_vehicle_stuck_on_an_item_raises_a_stall_alarm_once():
+    dog = _watchdog()
+    assert dog.update(1, 0.0, 0, np.array([0.0, 0.0, 0.0])) is None
+    # 10 m climb at 1 m/s, doubled, plus 30 s of slack = 50 s
+    assert dog.update(1, 49.0, 0, np.array([0.0, 0.0, 1.0])) is None
+    alarm = dog.update(1, 51.0, 0, np.array([0.0, 0.0, 1.0]))
+    assert alarm.kind == "stalled" and "mission item 0" in alarm.message
+    assert dog.update(1, 60.0, 0, np.array([0.0, 0.0, 1.0])) is None  # raised once
+
+
+def test_leaving_the_corridor_and_nearing_the_fence_raise_alarms():
+    dog = _watchdog()
+    dog.update(1, 0.0, 0, np.array([0.0, 0.0, 10.0]))
+    dog.update(1, 1.0, 2, np.array([5.0, 0.0, 10.0]))
+    alarm = dog.update(1, 2.0, 2, np.array([20.0, 30.0, 10.0]))  # 30 m east of the line to (50, 0)
+    assert alarm.kind == "corridor" and "30 m off its planned track" in alarm.message
+    dog = _watchdog(corridor_m=1000.0)
+    dog.update(1, 0.0, 0, np.array([0.0, 0.0, 10.0]))
+    alarm = dog.update(1, 1.0, 0, np.array([95.0, 0.0, 10.0]))
+    assert alarm.kind == "fence" and "within 5 m of the geofence" in alarm.message
+
+
+def test_a_reported_breach_is_an_alarm_even_on_track():
+    dog = _watchdog()
+    alarm = dog.update(1, 0.0, 0, np.array([0.0, 0.0, 1.0]), fence_breach_reported=True)
+    assert alarm.kind == "fence" and "geofence breach" in alarm.message
