@@ -12,6 +12,7 @@ from .errors import SimError
 from .fleet import Fleet, FleetConfig
 from .mavlink_server import API_PORT_BASE, GCS_PORT, SimServer, api_port
 from .params import SPECS
+from .ports import PX4_LOCAL_PORT_BASE
 from .runner import Runner
 from .world import Home, World
 
@@ -36,6 +37,18 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param {name}: {value!r} is not a number") from exc
 
 
+def _local_ports(text: str) -> tuple[int, int]:
+    try:
+        parts = [int(x) for x in text.split(",")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError("--local-port-base wants GCS,API (e.g. 18570,14580) or 0") from exc
+    if len(parts) == 1 and parts[0] == 0:
+        return 0, 0
+    if len(parts) != 2 or not all(0 <= x <= 65535 - 256 for x in parts):
+        raise argparse.ArgumentTypeError("--local-port-base wants GCS,API (e.g. 18570,14580) or 0")
+    return parts[0], parts[1]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=1, help="number of quadrotors (at most 250 per emulator)")
     p.add_argument("--sysid-base", type=int, default=1, help="system id of vehicle 0 (default 1)")
@@ -47,6 +60,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--api-host", default="127.0.0.1", help="where the offboard/API links send")
     p.add_argument("--api-port-base", type=int, default=API_PORT_BASE,
                    help="API port of vehicle 0 (default 14540); see README for the scheme")
+    p.add_argument("--local-port-base", type=_local_ports, default=None, metavar="GCS,API",
+                   help="local UDP ports: vehicle k binds its GCS link to GCS+k and its offboard link to API+k"
+                        " (PX4 SITL's 18570,14580 with the default remote ports; else ephemeral); 0 = ephemeral")
+    p.add_argument("--no-payload", action="store_true",
+                   help="no payload component (191) in the emulator: run `uavcluster payload` beside it instead")
     p.add_argument("--physics-hz", type=float, default=250.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--wind", default="0,0,0", help="steady wind N,E,D in m/s")
@@ -72,18 +90,29 @@ def build_server(args: argparse.Namespace) -> SimServer:
         wind_ned_mps=wind,
         disturbance_mps2=args.disturbance, param_overrides=dict(args.param),
     )
+    local = args.local_port_base
+    if local is None:
+        # PX4's fixed local ports with PX4's remote ports; a moved plan (tests, benchmarks,
+        # several emulators side by side) binds ephemeral ports so emulators never collide.
+        px4_plan = args.api_port_base == API_PORT_BASE and args.gcs_port == GCS_PORT
+        local = PX4_LOCAL_PORT_BASE if px4_plan else (0, 0)
     return SimServer(Fleet(config, world), gcs_host=args.gcs_host, gcs_port=args.gcs_port,
-                     api_host=args.api_host, api_port_base=args.api_port_base)
+                     api_host=args.api_host, api_port_base=args.api_port_base, local_port_base=local,
+                     payload=not args.no_payload)
 
 
 def connection_help(server: SimServer, args: argparse.Namespace) -> str:
     n = server.fleet.count
     h = server.fleet.world.home
+    gcs_local = server.links[0].endpoints[1].local_port
+    api_local = server.links[0].endpoints[0].local_port
     lines = [
         f"uav-cluster emulator: {n} PX4-like quadrotor(s), sysid {args.sysid_base}..{args.sysid_base + n - 1},"
         f" home {h.lat_deg:.6f},{h.lon_deg:.6f}"
         f" {h.alt_m:.1f} m AMSL, speedup {args.speedup:g}",
         f"  GCS link: every vehicle -> udp {args.gcs_host}:{args.gcs_port} (QGroundControl listens there)",
+        f"  local ports of vehicle 0: GCS link {gcs_local}, offboard link {api_local}"
+        + ("" if args.no_payload else "; payload component 191 on both links"),
     ]
     shown = min(n, 3)
     for k in range(shown):

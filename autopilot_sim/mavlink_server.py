@@ -1,12 +1,17 @@
 """The thin async MAVLink layer: one UDP endpoint pair per simulated vehicle.
 
-Like PX4 SITL, vehicle k (system id k+1, component 1) has two links:
-  - the offboard/API link, sending to 127.0.0.1:api_port(k) (14540+k for the first ten), and
-  - the GCS link, sending to the GCS port (14550), where QGroundControl tells vehicles apart by
-    system id.
-Each link answers whoever talks to it (PX4 switches its remote to the last sender), and has
-its own sequence numbers so a GCS can count packet loss per link. Incoming datagrams are
-parsed defensively: garbage, unknown messages and messages for other systems are dropped.
+Like PX4 SITL (ROMFS/px4fmu_common/init.d-posix/px4-rc.mavlink), vehicle k (system id k+1,
+component 1) has two links:
+  - the offboard/API link (PX4 mode `onboard`), bound to local UDP 14580+k and sending to
+    127.0.0.1:api_port(k) (14540+k for the first ten), and
+  - the GCS link (mode `normal`), bound to local UDP 18570+k and sending to the GCS port
+    (14550), where QGroundControl tells vehicles apart by system id.
+Each link streams its mode's default set (streams.py), answers whoever talks to it (PX4
+switches its remote to the last sender), has its own sequence numbers per component so a GCS
+can count loss per link, and forwards what it receives to the other link unless the message is
+for the autopilot alone (PX4's Mavlink::forward_message). The payload component (191, payload.py)
+sends from the same sockets. Incoming datagrams are parsed defensively: garbage, unknown
+messages and messages for other systems are dropped.
 """
 
 from __future__ import annotations
@@ -20,42 +25,30 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from . import streams
 from . import telemetry as tm
+from .commands import CommandTable
 from .errors import SimError
 from .fleet import Fleet, FleetConfig
-from .modes import FlightMode, from_px4
+from .ftp import FtpServer
+from .payload import COMPID as PAYLOAD_COMPID
+from .payload import PayloadComponent
 from .physics import yaw_from_quat
 from .ports import API_PORT_BASE, GCS_PORT, api_port
 from .protocols import MissionService, ParamService
-from .vehicle import ACCEPTED, OffboardTarget, Outcome, Vehicle
+from .vehicle import OffboardTarget, Outcome, Vehicle
 from .world import World
 
 M = mavlink
 log = logging.getLogger("autopilot_sim.mavlink")
 
-# msgid -> (builder name, default rate Hz). Rates are PX4's GCS-link ones where they matter to
-# a client; positions come at 10 Hz so a 20 Hz GCS loop can ask for more with SET_MESSAGE_INTERVAL.
-STREAMS: dict[int, tuple[str, float]] = {
-    M.MAVLINK_MSG_ID_HEARTBEAT: ("heartbeat", 1.0),
-    M.MAVLINK_MSG_ID_SYS_STATUS: ("sys_status", 1.0),
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: ("extended_sys_state", 1.0),
-    M.MAVLINK_MSG_ID_ATTITUDE: ("attitude", 15.0),
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("local_position_ned", 10.0),
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("global_position_int", 10.0),
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: ("gps_raw_int", 5.0),
-    M.MAVLINK_MSG_ID_VFR_HUD: ("vfr_hud", 4.0),
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: ("battery_status", 0.5),
-    M.MAVLINK_MSG_ID_HOME_POSITION: ("home_position", 0.5),
-    M.MAVLINK_MSG_ID_MISSION_CURRENT: ("mission_current", 1.0),
-    M.MAVLINK_MSG_ID_ADSB_VEHICLE: ("adsb_vehicle", 2.0),
-}
-ON_REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
-PRIORITY_STREAMS = frozenset({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED})
-FORCE_ARM_MAGIC = 21196
+STREAMS = streams.STREAMS
+_BUILDERS = {mid: name for table in STREAMS.values() for mid, (name, _hz) in table.items()}
+_LPN = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
 class Endpoint:
-    """One UDP socket of one vehicle, with its own parser and sequence numbers.
+    """One UDP socket of one vehicle, with its own parser, streams and sequence numbers.
 
     It sends to its configured remote and to every peer that sent it a valid MAVLink message
     in the last PEER_TIMEOUT_S (so QGroundControl and MAVProxy can share a link). Garbage
@@ -65,22 +58,46 @@ class Endpoint:
     PEER_TIMEOUT_S = 10.0
 
     def __init__(self, name: str, sysid: int, default_remote: tuple[str, int], bind_host: str,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, bind_port: int = 0, mode: str = streams.GCS):
         self.name = name
+        self.sysid = sysid
+        self.mode = mode
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
-        self.sock.bind((bind_host, 0))
+        try:
+            self.sock.bind((bind_host, bind_port))
+        except OSError as exc:
+            self.sock.close()
+            raise SimError(f"system {sysid}: cannot bind its {name} link to UDP {bind_host}:{bind_port} ({exc});"
+                           " another emulator or PX4 SITL holds it? --local-port-base 0 binds ephemeral ports") from exc
         self.default_remote = default_remote
         self.peers: dict[tuple[str, int], float] = {}
+        self.seen: set[tuple[int, int]] = set()  # (sysid, compid) heard here, for forwarding
         self._destinations: list[tuple[str, int]] = [default_remote]
         self.clock = clock
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self._encoders = {1: self.encoder}
         self.parser = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser.robust_parsing = True
         self._expected_length = self.parser.expected_length
+        self.interval_s = {mid: 1.0 / hz for mid, (_n, hz) in STREAMS[mode].items()}
+        self.next_due = dict.fromkeys(self.interval_s, 0.0)
+        self.ftp: FtpServer | None = None
+        self.ftp_target = (0, 0)
         self.sent = 0
         self.received = 0
         self.bad = 0
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def set_interval(self, msgid: int, interval_s: float) -> None:
+        self.interval_s[msgid] = interval_s
+        self.next_due[msgid] = 0.0
+
+    def set_rate(self, msgid: int, hz: float) -> None:
+        self.set_interval(msgid, 1.0 / hz if hz > 0 else 0.0)
 
     def heard_from(self, addr: tuple[str, int]) -> None:
         new = addr not in self.peers
@@ -99,15 +116,34 @@ class Endpoint:
     def _refresh_destinations(self) -> None:
         self._destinations = [self.default_remote] + [a for a in self.peers if a != self.default_remote]
 
-    def send(self, msg: M.MAVLink_message) -> None:
-        buf = msg.pack(self.encoder)
-        self.encoder.seq = (self.encoder.seq + 1) % 256
+    def send(self, msg: M.MAVLink_message, comp: int = 1) -> None:
+        enc = self._encoders.get(comp)
+        if enc is None:
+            enc = self._encoders[comp] = M.MAVLink(None, srcSystem=self.sysid, srcComponent=comp)
+        buf = msg.pack(enc)
+        enc.seq = (enc.seq + 1) % 256
+        self.send_raw(buf)
+
+    def send_hot(self, payload: bytes, msgid: int) -> None:
+        """A pre-packed autopilot payload (streams.HotPayloads), framed without pymavlink."""
+        enc = self.encoder
+        buf = streams.frame_v2(payload, msgid, streams.HOT[msgid], enc.seq, self.sysid, 1)
+        enc.seq = (enc.seq + 1) % 256
+        self.send_raw(buf)
+
+    def send_raw(self, buf: bytes) -> None:
         for dest in self._destinations:
             try:
                 self.sock.sendto(buf, dest)
                 self.sent += 1
             except OSError:
                 pass  # UDP: a full buffer or nobody listening is a lost datagram, not an error
+
+    def was_seen(self, sysid: int, compid: int) -> bool:
+        """PX4's MavlinkReceiver::component_was_seen: may a message for (sysid, compid) go here?"""
+        if sysid == 0:
+            return bool(self.seen)
+        return any(s == sysid and (compid == 0 or c == compid) for s, c in self.seen)
 
     def parse(self, data: bytes) -> list[M.MAVLink_message]:
         """Messages in one datagram. A datagram is parsed on its own: a truncated or garbage
@@ -123,28 +159,28 @@ class Endpoint:
 
 
 class VehicleLink:
-    """MAVLink front-end of one vehicle: dispatch table, streams and protocol services."""
+    """MAVLink front-end of one vehicle: dispatch table, streams and protocol services, and
+    the vehicle's payload component (None when the payload runs as its own process)."""
 
-    def __init__(self, server: SimServer, vehicle: Vehicle, endpoints: list[Endpoint]):
+    def __init__(self, server: SimServer, vehicle: Vehicle, endpoints: list[Endpoint], payload: bool = True):
         self.server = server
         self.vehicle = vehicle
         self.endpoints = endpoints
-        self.interval_s = {mid: 1.0 / hz for mid, (_n, hz) in STREAMS.items()}
-        self.next_due = dict.fromkeys(STREAMS, 0.0)
         self.missions = MissionService(vehicle)
         self.params = ParamService(vehicle)
+        self.payload = PayloadComponent(vehicle.sysid, vehicle.fleet.world, vehicle.fleet.rng) if payload else None
         self.reached_repeats: list[tuple[int, int, float]] = []  # (seq, repeats left, next time)
 
     # -- sending -------------------------------------------------------------------------------
-    def broadcast(self, msg: M.MAVLink_message) -> None:
+    def broadcast(self, msg: M.MAVLink_message, comp: int = 1) -> None:
         for ep in self.endpoints:
-            ep.send(msg)
+            ep.send(msg, comp)
 
-    def reply(self, peer: Endpoint | None, msg: M.MAVLink_message) -> None:
+    def reply(self, peer: Endpoint | None, msg: M.MAVLink_message, comp: int = 1) -> None:
         if peer is None:
-            self.broadcast(msg)
+            self.broadcast(msg, comp)
         else:
-            peer.send(msg)
+            peer.send(msg, comp)
 
     def build(self, msgid: int, snap: tm.FrameSnapshot) -> list[M.MAVLink_message]:
         v = self.vehicle
@@ -152,24 +188,41 @@ class VehicleLink:
             return self.server.adsb_cache(snap)
         if msgid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [tm.autopilot_version(v)]
-        name = STREAMS[msgid][0]
+        name = _BUILDERS[msgid]
         fn = getattr(tm, name)
-        if name in ("heartbeat", "extended_sys_state", "mission_current"):
+        if name in streams.NO_SNAPSHOT:
             return [fn(v)]
         return [fn(v, snap)]
 
-    def send_streams(self, now_s: float, snap: tm.FrameSnapshot, msgids=None) -> None:
-        for msgid, interval in self.interval_s.items():
-            if msgids is not None and msgid not in msgids:
-                continue
-            if interval <= 0 or now_s < self.next_due[msgid]:
-                continue
-            # Due times sit on a grid of the interval on the simulation clock, so every vehicle
-            # streaming a message at one rate sends it in the same frame: a GCS gets the whole
-            # fleet's samples together instead of spread over the period.
-            self.next_due[msgid] = (math.floor(now_s / interval + 1e-9) + 1) * interval
-            for msg in self.build(msgid, snap):
-                self.broadcast(msg)
+    def send_priority(self, now_s: float, snap: tm.FrameSnapshot) -> None:
+        """LOCAL_POSITION_NED of this vehicle on every link where it is due."""
+        index = self.vehicle.index
+        for ep in self.endpoints:
+            interval = ep.interval_s.get(_LPN, 0.0)
+            if interval > 0 and now_s >= ep.next_due[_LPN]:
+                ep.next_due[_LPN] = (math.floor(now_s / interval + 1e-9) + 1) * interval
+                ep.send_hot(snap.hot.get(_LPN, index), _LPN)
+
+    def send_streams(self, now_s: float, snap: tm.FrameSnapshot) -> None:
+        built: dict[int, list[M.MAVLink_message]] = {}
+        index = self.vehicle.index
+        for ep in self.endpoints:
+            due = ep.next_due
+            for msgid, interval in ep.interval_s.items():
+                if interval <= 0 or now_s < due[msgid]:
+                    continue
+                # Due times sit on a grid of the interval on the simulation clock, so every vehicle
+                # streaming a message at one rate sends it in the same frame: a GCS gets the whole
+                # fleet's samples together instead of spread over the period.
+                due[msgid] = (math.floor(now_s / interval + 1e-9) + 1) * interval
+                if msgid in streams.HOT:
+                    ep.send_hot(snap.hot.get(msgid, index), msgid)
+                    continue
+                msgs = built.get(msgid)
+                if msgs is None:
+                    msgs = built[msgid] = self.build(msgid, snap)
+                for msg in msgs:
+                    ep.send(msg)
 
     def flush_events(self, snap: tm.FrameSnapshot, wall_s: float) -> None:
         v = self.vehicle
@@ -183,6 +236,10 @@ class VehicleLink:
             elif kind == "item_reached":
                 self.broadcast(M.MAVLink_mission_item_reached_message(ev[1]))
                 self.reached_repeats.append((ev[1], 3, wall_s + 1.0))
+                if self.payload is not None:
+                    pos = v.fleet.state.pos_ned_m[v.index]
+                    for msg in self.payload.on_item_reached(ev[1], snap.time_boot_ms, v.in_air, pos):
+                        self.broadcast(msg, PAYLOAD_COMPID)
             elif kind == "mission_current":
                 self.broadcast(tm.mission_current(v))
             elif kind == "home":
@@ -198,9 +255,22 @@ class VehicleLink:
                     keep.append((seq, left, when))
             self.reached_repeats = keep
 
+    def poll_payload(self, snap: tm.FrameSnapshot) -> None:
+        p = self.payload
+        if p is None:
+            return
+        v = self.vehicle
+        for msg in p.poll(v.now_s, snap.time_boot_ms, v.in_air, v.fleet.state.pos_ned_m[v.index]):
+            self.broadcast(msg, PAYLOAD_COMPID)
+        for peer, msg in p.poll_params():
+            self.reply(peer, msg, PAYLOAD_COMPID)
+
     def poll_services(self, wall_s: float) -> None:
         for ep in self.endpoints:
             ep.expire_peers()
+            if ep.ftp is not None:
+                for chunk in ep.ftp.poll():
+                    ep.send(M.MAVLink_file_transfer_protocol_message(0, *ep.ftp_target, chunk))
         for peer, msg in self.missions.poll(wall_s) + self.params.poll():
             self.reply(peer, msg)
 
@@ -217,13 +287,31 @@ class VehicleLink:
                 continue
             ep.received += 1
             ep.heard_from(addr)
-            handler = getattr(self, "_handle_" + msg.get_type(), None)
-            if handler is None or not self._for_us(msg):
-                continue
+            ep.seen.add((msg.get_srcSystem(), msg.get_srcComponent()))
+            self._forward(ep, msg)
             try:
-                handler(msg, ep)
+                if self.payload is not None and self.payload.addressed(msg):
+                    for peer, reply in self.payload.handle(msg, ep):
+                        self.reply(peer, reply, PAYLOAD_COMPID)
+                    continue
+                handler = getattr(self, "_handle_" + msg.get_type(), None)
+                if handler is not None and self._for_us(msg):
+                    handler(msg, ep)
             except Exception:
                 log.exception("vehicle %d: error handling %s", self.vehicle.sysid, msg.get_type())
+
+    def _forward(self, ep: Endpoint, msg: M.MAVLink_message) -> None:
+        """PX4 forwards between its links (-f) what is not for the autopilot alone, to a link
+        that has seen the target (heartbeats too: MAV_HB_FORW_EN defaults to 1)."""
+        target_sys = getattr(msg, "target_system", 0)
+        target_comp = getattr(msg, "target_component", 0)
+        if target_sys == self.vehicle.sysid and target_comp == 1:
+            return
+        raw = None
+        for other in self.endpoints:
+            if other is not ep and other.was_seen(target_sys, target_comp):
+                raw = raw or bytes(msg.get_msgbuf())
+                other.send_raw(raw)
 
     def _for_us(self, msg: M.MAVLink_message) -> bool:
         target = getattr(msg, "target_system", 0)
@@ -244,6 +332,16 @@ class VehicleLink:
         if msg.tc1 == 0:
             now_ns = int(self.vehicle.now_s * 1e9)
             ep.send(M.MAVLink_timesync_message(now_ns, msg.ts1))
+
+    def _handle_FILE_TRANSFER_PROTOCOL(self, msg, ep: Endpoint) -> None:
+        # PX4 answers FTP for its own component id or 0 only (mavlink_ftp.cpp handle_message).
+        if msg.target_component not in (0, 1):
+            return
+        if ep.ftp is None:
+            ep.ftp = FtpServer(self.server.ftp_files)
+        ep.ftp_target = self._requester(msg)
+        for reply in ep.ftp.handle(msg.payload):
+            ep.send(M.MAVLink_file_transfer_protocol_message(0, *ep.ftp_target, reply))
 
     # commands
     def _handle_COMMAND_LONG(self, msg, ep: Endpoint) -> None:
@@ -364,110 +462,15 @@ class VehicleLink:
             self.reply(peer, msg)
 
 
-class CommandTable:
-    """MAV_CMD handlers: each returns an Outcome; anything not listed is UNSUPPORTED."""
-
-    def execute(self, link: VehicleLink, ep: Endpoint, command: int, p: list[float], frame: int) -> Outcome:
-        handler = getattr(self, f"cmd_{command}", None)
-        if handler is None:
-            return Outcome(M.MAV_RESULT_UNSUPPORTED)
-        return handler(link, ep, p, frame)
-
-    @staticmethod
-    def _alt_amsl(v: Vehicle, alt: float, frame: int) -> float:
-        if math.isnan(alt):
-            return alt
-        if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            return alt + v.home_alt_amsl_m
-        return alt
-
-    def cmd_400(self, link, ep, p, frame):  # COMPONENT_ARM_DISARM
-        force = int(round(p[1])) == FORCE_ARM_MAGIC if not math.isnan(p[1]) else False
-        if p[0] == 1:
-            return link.vehicle.arm(force=force)
-        return link.vehicle.disarm(force=force)
-
-    def cmd_22(self, link, ep, p, frame):  # NAV_TAKEOFF
-        return link.vehicle.takeoff(self._alt_amsl(link.vehicle, p[6], frame))
-
-    def cmd_21(self, link, ep, p, frame):  # NAV_LAND
-        return link.vehicle.land()
-
-    def cmd_20(self, link, ep, p, frame):  # NAV_RETURN_TO_LAUNCH
-        return link.vehicle.rtl()
-
-    def cmd_17(self, link, ep, p, frame):  # NAV_LOITER_UNLIM
-        return link.vehicle.hold()
-
-    def cmd_176(self, link, ep, p, frame):  # DO_SET_MODE
-        if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return Outcome(M.MAV_RESULT_UNSUPPORTED, "only PX4 custom modes")
-        mode = from_px4(int(p[1]), int(p[2]) if not math.isnan(p[2]) else 0)
-        if mode is None:
-            return Outcome(M.MAV_RESULT_DENIED, "unknown mode")
-        return link.vehicle.set_mode(mode)
-
-    def cmd_192(self, link, ep, p, frame):  # DO_REPOSITION
-        v = link.vehicle
-        return v.reposition(p[4], p[5], self._alt_amsl(v, p[6], frame), p[0] if not math.isnan(p[0]) else -1)
-
-    def cmd_178(self, link, ep, p, frame):  # DO_CHANGE_SPEED
-        return link.vehicle.change_speed(p[1])
-
-    def cmd_179(self, link, ep, p, frame):  # DO_SET_HOME
-        v = link.vehicle
-        return v.set_home(p[0] == 1, p[4], p[5], self._alt_amsl(v, p[6], frame))
-
-    def cmd_185(self, link, ep, p, frame):  # DO_FLIGHTTERMINATION
-        if p[0] > 0.5:
-            return link.vehicle.disarm(force=True, reason="Flight termination")
-        return Outcome(ACCEPTED)
-
-    def cmd_300(self, link, ep, p, frame):  # MISSION_START
-        v = link.vehicle
-        if not math.isnan(p[0]) and p[0] > 0:
-            out = v.mission_set_current(int(p[0]))
-            if not out.ok:
-                return out
-        return v.set_mode(FlightMode.MISSION)
-
-    def cmd_224(self, link, ep, p, frame):  # DO_SET_MISSION_CURRENT
-        return link.vehicle.mission_set_current(int(p[0]))
-
-    def cmd_31010(self, link, ep, p, frame):  # USER_1: take a water sample here
-        return link.vehicle.sample_water()
-
-    def cmd_511(self, link, ep, p, frame):  # SET_MESSAGE_INTERVAL
-        msgid, interval_us = int(p[0]), p[1]
-        if msgid not in STREAMS:
-            return Outcome(M.MAV_RESULT_UNSUPPORTED, f"no stream for message {msgid}")
-        if interval_us == 0:
-            link.interval_s[msgid] = 1.0 / STREAMS[msgid][1]
-        elif interval_us < 0:
-            link.interval_s[msgid] = 0.0
-        else:
-            link.interval_s[msgid] = max(interval_us / 1e6, link.server.fleet.frame_dt_s)
-        link.next_due[msgid] = 0.0
-        return Outcome(ACCEPTED)
-
-    def cmd_510(self, link, ep, p, frame):  # GET_MESSAGE_INTERVAL
-        msgid = int(p[0])
-        interval = link.interval_s.get(msgid)
-        us = 0 if interval is None else (-1 if interval <= 0 else int(interval * 1e6))
-        return Outcome(ACCEPTED, follow_up=(M.MAVLink_message_interval_message(msgid, us),))
-
-    def cmd_512(self, link, ep, p, frame):  # REQUEST_MESSAGE
-        msgid = int(p[0])
-        if msgid not in STREAMS and msgid not in ON_REQUEST_ONLY:
-            return Outcome(M.MAV_RESULT_UNSUPPORTED, f"cannot send message {msgid}")
-        return Outcome(ACCEPTED, follow_up=tuple(link.build(msgid, link.server.snapshot())))
-
-    def cmd_520(self, link, ep, p, frame):  # REQUEST_AUTOPILOT_CAPABILITIES
-        return Outcome(ACCEPTED, follow_up=(tm.autopilot_version(link.vehicle),))
-
-
 class SimServer:
-    """Sockets for every vehicle of a fleet, driven by the runner once per frame."""
+    """Sockets for every vehicle of a fleet, driven by the runner once per frame.
+
+    local_port_base = (gcs, api): vehicle k binds its GCS link to gcs+k and its offboard link
+    to api+k (PX4 SITL: 18570, 14580; ports.PX4_LOCAL_PORT_BASE); 0 binds ephemeral ports. A
+    local port that is also a destination of the plan (above 30 vehicles the API ports
+    14550+k reach 14580) is bound ephemeral instead, so no vehicle hears another's telemetry.
+    payload=False leaves the payload component to a separate `uavcluster payload` process.
+    """
 
     def __init__(
         self,
@@ -478,23 +481,39 @@ class SimServer:
         api_port_base: int = API_PORT_BASE,
         bind_host: str = "0.0.0.0",
         clock: Callable[[], float] | None = None,
+        local_port_base: tuple[int, int] = (0, 0),
+        payload: bool = True,
+        ftp_files: dict[str, bytes] | None = None,
     ):
         self.fleet = fleet
         self.clock = clock or time.monotonic
         self.commands = CommandTable()
         self.links: list[VehicleLink] = []
+        self.ftp_files = dict(ftp_files or {})
         self._snap: tm.FrameSnapshot | None = None
         self._snap_time = -1.0
         self._adsb: tuple[float, list] = (-1.0, [])
         ports = [api_port(k, api_port_base) for k in range(fleet.count)]
         if gcs_port in ports:
             raise SimError(f"GCS port {gcs_port} collides with a vehicle API port")
-        for k, v in enumerate(fleet.vehicles):
-            eps = [
-                Endpoint("api", v.sysid, (api_host, ports[k]), bind_host, self.clock),
-                Endpoint("gcs", v.sysid, (gcs_host, gcs_port), bind_host, self.clock),
-            ]
-            self.links.append(VehicleLink(self, v, eps))
+        remotes = set(ports) | {gcs_port}
+        gcs_local, api_local = local_port_base
+
+        def local(base: int, k: int) -> int:
+            return base + k if base and base + k not in remotes else 0
+
+        try:
+            for k, v in enumerate(fleet.vehicles):
+                eps = [
+                    Endpoint("api", v.sysid, (api_host, ports[k]), bind_host, self.clock, local(api_local, k),
+                             streams.ONBOARD),
+                    Endpoint("gcs", v.sysid, (gcs_host, gcs_port), bind_host, self.clock, local(gcs_local, k),
+                             streams.GCS),
+                ]
+                self.links.append(VehicleLink(self, v, eps, payload=payload))
+        except SimError:
+            self.close()
+            raise
         self._by_fd = {ep.sock.fileno(): (link, ep) for link in self.links for ep in link.endpoints}
 
     @classmethod
@@ -538,13 +557,14 @@ class SimServer:
         # loop waits for; the rest of the telemetry follows.
         for link in self.links:
             try:
-                link.send_streams(now_s, snap, PRIORITY_STREAMS)
+                link.send_priority(now_s, snap)
             except Exception:
                 log.exception("vehicle %d: telemetry failed", link.vehicle.sysid)
         for link in self.links:
             try:
                 link.flush_events(snap, wall)
                 link.send_streams(now_s, snap)
+                link.poll_payload(snap)
                 link.poll_services(wall)
             except Exception:  # one vehicle's fault must not silence the fleet
                 log.exception("vehicle %d: telemetry failed", link.vehicle.sysid)

@@ -8,6 +8,9 @@ import socket
 API_PORT_BASE = 14540
 GCS_PORT = 14550
 PX4_API_PORTS = 10  # PX4 SITL gives distinct API ports to its first ten instances
+# Local ports PX4 SITL instance k binds (init.d-posix/px4-rc.mavlink): GCS link 18570+k,
+# offboard link 14580+k.
+PX4_LOCAL_PORT_BASE = (18570, 14580)
 
 
 def api_port(k: int, base: int = API_PORT_BASE) -> int:
@@ -43,4 +46,15 @@ def free_port_plan(vehicles: int, rng: random.Random | None = None) -> tuple[int
         ports = [api_port(k, base) for k in range(vehicles)] + [gcs]
         if all(_udp_free(p) for p in ports):
             return base, gcs
+    raise OSError("no free block of UDP ports found")
+
+
+def free_local_port_plan(vehicles: int, rng: random.Random | None = None) -> tuple[int, int]:
+    """(gcs_local_base, api_local_base) for SimServer(local_port_base=...), all free now."""
+    rng = rng or random.Random()
+    for _ in range(500):
+        gcs = rng.randrange(20000, 60000 - 2 * vehicles - 10, 10)
+        api = gcs + vehicles + 10 - vehicles % 10
+        if all(_udp_free(p) for k in range(vehicles) for p in (gcs + k, api + k)):
+            return gcs, api
     raise OSError("no free block of UDP ports found")

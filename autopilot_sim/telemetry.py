@@ -8,7 +8,8 @@ constructor. Field semantics follow PX4's streams (units: mm, cm/s, cdeg, degE7)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -16,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .fleet import Fleet
 from .modes import FlightMode, custom_mode
 from .physics import quat_to_euler
+from .streams import HotPayloads
 from .vehicle import Vehicle
 
 M = mavlink
@@ -63,6 +65,10 @@ class FrameSnapshot:
     home_lon_e7: np.ndarray
     home_alt_mm: np.ndarray
     voltage_v: np.ndarray
+    hot: HotPayloads = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.hot = HotPayloads(self)
 
     @classmethod
     def take(cls, fleet: Fleet) -> FrameSnapshot:
@@ -226,6 +232,17 @@ def adsb_vehicles(fleet: Fleet) -> list[M.MAVLink_message]:
             M.ADSB_EMITTER_TYPE_UAV, 0, flags, 0,
         ))
     return out
+
+
+def system_time(v: Vehicle, snap: FrameSnapshot) -> M.MAVLink_message:
+    """PX4's SYSTEM_TIME stream (streams/SYSTEM_TIME.hpp): the host's real-time clock in µs and
+    the time since boot; PX4 skips a send while the clock is before 2001 (not set yet)."""
+    return M.MAVLink_system_time_message(int(time.time() * 1e6), snap.time_boot_ms)
+
+
+def timesync_request(v: Vehicle, snap: FrameSnapshot) -> M.MAVLink_message:
+    """PX4's TIMESYNC stream on an onboard link: a request (tc1 = 0) stamped with boot time in ns."""
+    return M.MAVLink_timesync_message(0, snap.time_usec * 1000)
 
 
 def statustext(severity: int, text: str) -> M.MAVLink_message:

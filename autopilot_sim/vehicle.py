@@ -15,8 +15,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from . import feasibility
 from . import mission as mi
+from .arming import arming_failure
 from .controller import MOTORS_FLYING, MOTORS_IDLE, MOTORS_OFF
+from .fence_guard import FenceGuard
 from .mission_exec import MissionRunner
 from .modes import FlightMode
 from .params import ParamStore
@@ -91,12 +94,12 @@ class Vehicle:
         # Mission
         self.mission = MissionRunner(self)
         self.fence_items: list[mi.MissionItem] = []
+        self.fence = FenceGuard(self)
         self.rally_items: list[mi.MissionItem] = []
         # Link / battery failsafes
         self.gcs_last_heartbeat_s: float | None = None
         self._gcs_lost = False
         self.battery_warning = 0  # 0 none, 1 low, 2 critical, 3 emergency
-        self._pm25_next_s = 0.0
 
     # -- state views ---------------------------------------------------------------------------
     @property
@@ -145,7 +148,8 @@ class Vehicle:
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
     def _say(self, severity: int, text: str) -> None:
-        self.events.append(("statustext", severity, text[:50]))
+        # Whole: PX4 sends a longer text as chunks of one STATUSTEXT id; the link layer splits it.
+        self.events.append(("statustext", severity, text))
 
     def _deny(self, text: str, result: int = DENIED) -> Outcome:
         self._say(SEV_CRITICAL, text)
@@ -163,24 +167,18 @@ class Vehicle:
 
     # -- commands ------------------------------------------------------------------------------
     def preflight_failure(self) -> str | None:
-        if self.crashed:
-            return "Arming denied: vehicle crashed"
-        if self.battery_warning >= 2 or self.fleet.battery_remaining[self.index] <= self.params["BAT_CRIT_THR"]:
-            return "Arming denied: battery critically low"
-        if not self.landed:
-            return "Arming denied: not landed"
-        if self.mode == FlightMode.MISSION and not self.mission_items:
-            return "Arming denied: no valid mission"
-        if self.mode == FlightMode.OFFBOARD and not self._offboard_fresh():
-            return "Arming denied: no offboard signal"
-        return None
+        failure = arming_failure(self)
+        return failure[1] if failure else None
 
     def arm(self, force: bool = False) -> Outcome:
+        """`force` (param2 21196) changes nothing: PX4 checks every arming request over MAVLink."""
         if self.armed:
             return Outcome(ACCEPTED)
-        failure = None if force and not self.crashed else self.preflight_failure()
+        failure = arming_failure(self)
         if failure:
-            return self._deny(failure, TEMPORARILY_REJECTED)
+            for line in failure[0]:
+                self._say(SEV_CRITICAL, line)
+            return self._deny(failure[1], TEMPORARILY_REJECTED)
         self.armed = True
         self._armed_at_s = self.now_s
         self._airborne_since_arm = False
@@ -202,8 +200,8 @@ class Vehicle:
     def set_mode(self, mode: FlightMode) -> Outcome:
         if mode == FlightMode.OFFBOARD and not self._offboard_fresh():
             return self._deny("Switching to Offboard rejected: no setpoints")
-        if mode == FlightMode.MISSION and not self.mission_items:
-            return self._deny("Mission rejected: no valid mission")
+        if mode == FlightMode.MISSION and not self.mission.valid:
+            return self._deny("Switching to Mission is currently not available", TEMPORARILY_REJECTED)
         if mode == FlightMode.TAKEOFF:
             return self.takeoff(math.nan)
         if mode == FlightMode.RTL:
@@ -216,16 +214,21 @@ class Vehicle:
         return Outcome(ACCEPTED)
 
     def takeoff(self, alt_amsl_m: float) -> Outcome:
+        """PX4 (navigator/takeoff.cpp): no altitude is too low. NaN climbs MIS_TAKEOFF_ALT above
+        where the vehicle is; a target below it is raised to it (and then, on the ground, there
+        is no takeoff: the setpoint must be 0.2 m up to trigger one)."""
         if not self.armed:
             return self._deny("Takeoff denied: disarmed")
         if self.in_air and self.mode == FlightMode.TAKEOFF:
             return Outcome(ACCEPTED)
         if math.isnan(alt_amsl_m):
-            target = self.params["MIS_TAKEOFF_ALT"]
+            target = self.alt_rel_m + self.params["MIS_TAKEOFF_ALT"]
+            self._say(SEV_INFO, f"Using default takeoff altitude: {self.params['MIS_TAKEOFF_ALT']:.1f} m")
         else:
             target = alt_amsl_m - self.home_alt_amsl_m
-        if target < 1.0:
-            return self._deny("Takeoff denied: altitude below 1 m")
+        if target < self.alt_rel_m:
+            target = self.alt_rel_m
+            self._say(SEV_CRITICAL, "Already higher than takeoff altitude")
         self._takeoff_alt_m = float(target)
         p = self.pos_local
         self._hold_ned = np.array([p[0], p[1], -self._takeoff_alt_m])
@@ -269,6 +272,10 @@ class Vehicle:
         else:
             n, e, _ = self.to_local(lat_deg, lon_deg, self.home_alt_amsl_m)
         d = cur[2] if math.isnan(alt_amsl_m) else -(alt_amsl_m - self.home_alt_amsl_m)
+        if not self.fence.allows(n, e, d):
+            self._say(SEV_CRITICAL, "Reposition is outside geofence")  # acked, but PX4 holds instead
+            self._enter(FlightMode.LOITER)
+            return Outcome(ACCEPTED)
         self._hold_ned = np.array([n, e, d])
         self._hold_speed = speed_mps if speed_mps > 0 else self.params["MPC_XY_CRUISE"]
         self._enter(FlightMode.LOITER, keep_hold=True)
@@ -287,25 +294,6 @@ class Vehicle:
     def _offboard_fresh(self) -> bool:
         return self.offboard is not None and self.now_s - self.offboard.received_s <= self.params["COM_OF_LOSS_T"]
 
-    def sample_water(self) -> Outcome:
-        if not self.in_air:
-            return self._deny("Sampling denied: not flying", TEMPORARILY_REJECTED)
-        p = self.fleet.state.pos_ned_m[self.index]
-        site = self.fleet.world.water_site_near(float(p[0]), float(p[1]))
-        if site is None:
-            return self._deny("Sampling failed: no sampling site below", FAILED)
-        period = ("flood", "normal", "dry")[int(self.params["SIM_WATER_PERIOD"])]
-        truth = site.periods.get(period)
-        if truth is None:
-            return self._deny(f"Sampling failed: site {site.id} has no {period} data", FAILED)
-        rng = self.fleet.rng
-        noise = self.fleet.world.water_noise_fraction
-        self.events.append(("named_value", "SITE", float(site.id)))
-        for name, value in truth.items():
-            self.events.append(("named_value", name, float(value * (1.0 + noise * rng.standard_normal()))))
-        self._say(SEV_INFO, f"Water sample taken at site {site.id}")
-        return Outcome(ACCEPTED)
-
     def mission_set_current(self, seq: int) -> Outcome:
         if not self.mission.set_current(seq):
             return self._deny(f"Mission item {seq} does not exist")
@@ -314,13 +302,24 @@ class Vehicle:
     def set_mission(self, items: list[mi.MissionItem], mission_type: int) -> None:
         if mission_type == mavlink.MAV_MISSION_TYPE_FENCE:
             self.fence_items = items
+            self.fence.load(items)
+            if self.mission.items:
+                self.mission.valid = self._mission_feasible(self.mission.items)  # PX4 re-checks on a new fence
             return
         if mission_type == mavlink.MAV_MISSION_TYPE_RALLY:
             self.rally_items = items
             return
-        self.mission.load(items)
+        self.mission.load(items, self._mission_feasible(items))
         if self.mode == FlightMode.MISSION and not items:
             self._enter(FlightMode.LOITER)
+
+    def _mission_feasible(self, items: list[mi.MissionItem]) -> bool:
+        lat, lon, _ = self.fleet.frame.to_geodetic(self.origin_ned + self.home_local)
+        verdict = feasibility.check(items, (float(lat[0]), float(lon[0])), self.home_alt_amsl_m, self.landed,
+                                    self.params, feasibility.great_circle_m, self.fence.item_allowed)
+        for text in verdict.messages:
+            self._say(SEV_CRITICAL, text)
+        return verdict.valid
 
     def set_home(self, use_current: bool, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> Outcome:
         if use_current:
@@ -376,11 +375,11 @@ class Vehicle:
         """Advance the logic by one frame. `resting`: physics has the vehicle on the ground."""
         now = self.now_s
         self._update_landed(resting, now)
+        self.fence.update(now)
         if self.armed:
             self._check_failsafes(now)
             self._check_auto_disarm(now)
         self._run_mode(now)
-        self._emit_payload(now)
 
     def _update_landed(self, resting: bool, now: float) -> None:
         frame_dt = self.fleet.frame_dt_s
@@ -497,8 +496,14 @@ class Vehicle:
 
     def _run_takeoff(self, now: float) -> None:
         p = self.params
+        if self.landed and self._takeoff_alt_m - self.alt_rel_m < 0.2:
+            self._write_setpoint(pos=self.pos_local.copy())  # too low to trigger a takeoff
+            return
         self._write_setpoint(pos=self._hold_ned, speed_up=p["MPC_TKO_SPEED"])
-        if abs(self.alt_rel_m - self._takeoff_alt_m) < p["NAV_MC_ALT_RAD"] and not self.landed:
+        radius = p["NAV_MC_ALT_RAD"]
+        if 0 < self._takeoff_alt_m < radius:
+            radius = self._takeoff_alt_m / 2  # mission_block.cpp: half a low takeoff altitude
+        if self.alt_rel_m > self._takeoff_alt_m - radius and not self.landed:
             self._enter(FlightMode.LOITER, keep_hold=True)
             self._say(SEV_INFO, "Takeoff complete")
 
@@ -572,15 +577,3 @@ class Vehicle:
             self._hold_ned = pos
         acc = t.acc_ned_mps2 if not np.isnan(t.acc_ned_mps2).all() else None
         self._write_setpoint(pos=pos, vel=vel, acc=acc, yaw=t.yaw_rad, yawrate=t.yawrate_radps)
-
-    # -- payload -------------------------------------------------------------------------------
-    def _emit_payload(self, now: float) -> None:
-        rate = self.params["SIM_PM25_RATE"]
-        if rate <= 0 or not self.in_air or not self.fleet.world.pm25 or now < self._pm25_next_s:
-            return
-        self._pm25_next_s = now + 1.0 / rate
-        phase = ("before", "after")[int(self.params["SIM_PM25_PHASE"])]
-        value = float(self.fleet.world.pm25_at(self.fleet.state.pos_ned_m[self.index:self.index + 1], phase)[0])
-        if not math.isnan(value):
-            value += self.fleet.world.pm25_noise_ugm3 * self.fleet.rng.standard_normal()
-            self.events.append(("named_value", "PM25", max(value, 0.0)))

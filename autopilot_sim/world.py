@@ -4,7 +4,7 @@ World file (JSON). Every length is metres in the world's local NED frame, whose 
 fleet's `home` (lat, lon, alt AMSL); `north_m`/`east_m` are offsets from it. All keys optional:
 
 {
-  "home": {"lat_deg": 30.27, "lon_deg": 120.15, "alt_m": 10.0},
+  "home": {"lat_deg": 30.27, "lon_deg": 120.15, "alt_m": 10.0},   # or "origin": the same
   "vehicle_radius_m": 0.3,
   "spawn": [{"north_m": 0, "east_m": 0, "yaw_deg": 0}, ...],     # else a grid, 4 m apart
   "obstacles": [{"north_m": 40, "east_m": 5, "radius_m": 3, "height_m": 60}],
@@ -18,6 +18,10 @@ fleet's `home` (lat, lon, alt AMSL); `north_m`/`east_m` are offsets from it. All
                                "normal": {...}, "dry": {...}}}],
   "water_noise_fraction": 0.01
 }
+
+`home` (alias `origin`) anchors the frame to the Earth. The emulator falls back to a default
+home; the standalone payload (`uavcluster payload`), flying beside a real PX4, anchors a world
+without one at the vehicle's HOME_POSITION instead (`World.origin` is None then).
 
 Obstacles are vertical cylinders from the ground up to height_m. Intruders move along their
 waypoints at speed_mps (looping or bouncing) and are reported to the GCS as ADSB_VEHICLE.
@@ -127,6 +131,7 @@ class World:
     pm25_noise_ugm3: float = 0.3
     water_sites: list[WaterSite] = field(default_factory=list)
     water_noise_fraction: float = 0.01
+    origin: Home | None = None  # the home/origin the file gave, if it gave one
 
     # -- loading -----------------------------------------------------------------------------
     @classmethod
@@ -148,7 +153,9 @@ class World:
         if not isinstance(data, dict):
             raise SimError("world must be a JSON object")
         try:
-            home = Home(**data["home"]) if "home" in data else Home()
+            given = data.get("home", data.get("origin"))
+            origin = Home(**{k: float(v) for k, v in given.items()}) if given is not None else None
+            home = origin or Home()
             obstacles = np.array(
                 [[float(o["north_m"]), float(o["east_m"]), float(o["radius_m"]), float(o.get("height_m", 1e4))]
                  for o in data.get("obstacles", [])],
@@ -190,6 +197,7 @@ class World:
                 pm25_noise_ugm3=float(pm.get("noise_ugm3", 0.3)),
                 water_sites=sites,
                 water_noise_fraction=float(data.get("water_noise_fraction", 0.01)),
+                origin=origin,
             )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise SimError(f"invalid world: {exc!r}") from exc
@@ -225,5 +233,14 @@ class World:
         for s in self.water_sites:
             d = math.hypot(north_m - s.north_m, east_m - s.east_m)
             if d <= s.radius_m and d < best_d:
+                best, best_d = s, d
+        return best
+
+    def water_site_within(self, north_m: float, east_m: float, radius_m: float) -> WaterSite | None:
+        """The nearest site at most radius_m away horizontally (the payload's PLD_SITE_RAD)."""
+        best, best_d = None, math.inf
+        for s in self.water_sites:
+            d = math.hypot(north_m - s.north_m, east_m - s.east_m)
+            if d <= radius_m and d < best_d:
                 best, best_d = s, d
         return best

@@ -80,8 +80,9 @@ class Gcs:
     def close(self) -> None:
         self.conn.close()
 
-    def recv(self, types, timeout_s: float = 5.0, sysid: int | None = 1, cond=None):
-        """The next message of `types` from `sysid` matching `cond`, or None at the deadline."""
+    def recv(self, types, timeout_s: float = 5.0, sysid: int | None = 1, cond=None, compid: int | None = 1):
+        """The next message of `types` from `sysid`'s component `compid` (the autopilot unless
+        told; 191 is the payload, None any) matching `cond`, or None at the deadline."""
         types = [types] if isinstance(types, str) else list(types)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -89,6 +90,8 @@ class Gcs:
             if msg is None:
                 continue
             if sysid is not None and msg.get_srcSystem() != sysid:
+                continue
+            if compid is not None and msg.get_srcComponent() != compid:
                 continue
             if cond is None or cond(msg):
                 return msg

@@ -1,14 +1,20 @@
-"""World features on the wire: PM2.5 readings, water samples, ADS-B intruders, GCS-link failsafe."""
+"""World features on the wire: PM2.5 readings and water samples from the payload component
+(191), ADS-B intruders, GCS-link failsafe."""
 
 from __future__ import annotations
 
 import json
+import math
+import struct
 import time
 
 import pytest
 from pymavlink.dialects.v20 import common as m
 
 from tests.sitl import Gcs, run_sim
+from tests.test_sim_mavlink import _upload
+
+PAYLOAD = m.MAV_COMP_ID_ONBOARD_COMPUTER
 
 pytestmark = pytest.mark.sitl
 
@@ -39,7 +45,8 @@ def named_values(gcs: Gcs, name: str, count: int, timeout_s: float) -> list[floa
     out = []
     deadline = time.monotonic() + timeout_s
     while len(out) < count and time.monotonic() < deadline:
-        msg = gcs.recv("NAMED_VALUE_FLOAT", deadline - time.monotonic(), cond=lambda v: v.name == name)
+        msg = gcs.recv("NAMED_VALUE_FLOAT", deadline - time.monotonic(), cond=lambda v: v.name == name,
+                       compid=PAYLOAD)
         if msg is not None:
             out.append(msg.value)
     return out
@@ -51,7 +58,7 @@ def pm25_over_vehicle_time(gcs: Gcs, vehicle_s: float) -> list[float]:
     out, first_ms, last_ms = [], None, None
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and (first_ms is None or last_ms - first_ms < vehicle_s * 1000):
-        msg = gcs.recv(["NAMED_VALUE_FLOAT", "LOCAL_POSITION_NED"], 1)
+        msg = gcs.recv(["NAMED_VALUE_FLOAT", "LOCAL_POSITION_NED"], 1, compid=None)
         if msg is None:
             continue
         if msg.get_type() == "LOCAL_POSITION_NED":
@@ -70,27 +77,37 @@ def test_pm25_readings_follow_the_active_field_and_stop_on_the_ground(flying):
     gcs.arm_and_takeoff(1, 10.0)
     before = named_values(gcs, "PM25", 10, 10)
     assert len(before) == 10 and abs(sum(before) / 10 - 45.0) < 0.3
-    gcs.set_param(1, "SIM_PM25_PHASE", 1, int32=True)
+    # The phase is the payload's parameter: PARAM_SET to component 191, answered by it.
+    wire = struct.unpack("<f", struct.pack("<i", 1))[0]
+    gcs.mav.param_set_send(1, PAYLOAD, b"PLD_PM25_PHASE", wire, m.MAV_PARAM_TYPE_INT32)
+    echo = gcs.recv("PARAM_VALUE", 10, cond=lambda v: v.param_id == "PLD_PM25_PHASE", compid=PAYLOAD)
+    assert echo is not None and struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == 1
     named_values(gcs, "PM25", 2, 3)
     after = named_values(gcs, "PM25", 10, 10)
     assert len(after) == 10 and abs(sum(after) / 10 - 35.0) < 0.3
 
 
 def test_water_sample_at_a_site_reports_every_indicator(flying):
+    """A stock NAV_LOITER_TIME item reached over the site triggers the sampler: no custom command."""
     gcs = flying
-    assert gcs.command(1, m.MAV_CMD_USER_1).result == m.MAV_RESULT_TEMPORARILY_REJECTED  # on the ground
+    assert gcs.command(1, m.MAV_CMD_USER_1).result == m.MAV_RESULT_UNSUPPORTED  # PX4 has no such command
+    home = gcs.recv("HOME_POSITION", 10)
+    loiter = {"frame": m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, "command": m.MAV_CMD_NAV_LOITER_TIME, "p1": 2.0,
+              "p2": 0.0, "p3": 0.0, "p4": math.nan, "x": home.latitude, "y": home.longitude, "z": 5.0}
+    assert _upload(gcs, [loiter]) == m.MAV_MISSION_ACCEPTED
     gcs.arm_and_takeoff(1, 5.0)
-    ack = gcs.command(1, m.MAV_CMD_USER_1)
-    assert ack.result == m.MAV_RESULT_ACCEPTED
+    assert gcs.set_mode(1, 4, 4).result == m.MAV_RESULT_ACCEPTED  # AUTO.MISSION
     got = {}
-    deadline = time.monotonic() + 15  # the loop ends once all six came; 3 s flaked under a stall
+    deadline = time.monotonic() + 30
     while len(got) < 6 and time.monotonic() < deadline:
-        msg = gcs.recv("NAMED_VALUE_FLOAT", 1, cond=lambda v: v.name != "PM25")
+        msg = gcs.recv("NAMED_VALUE_FLOAT", 1, cond=lambda v: v.name != "PM25", compid=PAYLOAD)
         if msg is not None:
             got[msg.name] = msg.value
     assert got["SITE"] == 7
     assert got["pH"] == pytest.approx(7.1, rel=0.05) and got["DO"] == pytest.approx(6.5, rel=0.05)
     assert set(got) == {"SITE", "pH", "COD", "TP", "NH3N", "DO"}
+    text = gcs.recv("STATUSTEXT", 10, cond=lambda t: "Water sample taken at site 7" in t.text, compid=PAYLOAD)
+    assert text is not None
 
 
 def test_intruders_are_reported_as_adsb_vehicles(flying):
