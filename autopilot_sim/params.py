@@ -93,9 +93,6 @@ _SPECS: list[ParamSpec] = [
     # Emulator-only
     ParamSpec("SIM_HOVER_AMPS", 18.0, FLOAT, 0.0, 200.0, "Battery current at hover thrust [A]"),
     ParamSpec("SIM_DIST_F", 0.0, FLOAT, 0.0, 10.0, "Disturbance amplitude F of F*sin(t) per axis [m/s^2]"),
-    ParamSpec("SIM_PM25_PHASE", 0, INT32, 0, 1, "Active PM2.5 field of the world: 0 before, 1 after"),
-    ParamSpec("SIM_WATER_PERIOD", 1, INT32, 0, 2, "Active water period: 0 flood, 1 normal, 2 dry"),
-    ParamSpec("SIM_PM25_RATE", 2.0, FLOAT, 0.0, 50.0, "PM2.5 readings per second while flying [Hz]"),
 ]
 
 SPECS: dict[str, ParamSpec] = {p.name: p for p in _SPECS}
