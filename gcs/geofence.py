@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 OCTAGON_SIDES = 8
+MAX_VERTICES = 60  # PX4 stores at most 64 fence items
 
 
 def fence_polygon(points_ne: np.ndarray, margin_m: float) -> np.ndarray:
@@ -28,6 +29,14 @@ def fence_polygon(points_ne: np.ndarray, margin_m: float) -> np.ndarray:
     circumradius = margin_m / math.cos(math.pi / OCTAGON_SIDES)
     angles = (np.arange(OCTAGON_SIDES) + 0.5) * 2 * math.pi / OCTAGON_SIDES
     octagon = circumradius * np.column_stack([np.cos(angles), np.sin(angles)])
+    poly = _grown_hull(pts, octagon)
+    if len(poly) > MAX_VERTICES:  # a round outline has many corners: fence its bounding box instead
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        poly = _grown_hull(np.array([lo, [lo[0], hi[1]], hi, [hi[0], lo[1]]]), octagon)
+    return poly
+
+
+def _grown_hull(pts: np.ndarray, octagon: np.ndarray) -> np.ndarray:
     grown = (pts[:, None, :] + octagon[None, :, :]).reshape(-1, 2)
     hull = ConvexHull(grown)
     return grown[hull.vertices]  # scipy lists 2-D hull vertices counter-clockwise

@@ -40,7 +40,7 @@ def test_items_at_null_island_without_a_position_or_too_far_are_refused_with_the
 
 
 @settings(max_examples=60)
-@given(pts=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=1, max_size=30),
+@given(pts=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=1, max_size=6),
        margin=st.floats(1.0, 50.0))
 def test_the_fence_keeps_every_planned_point_at_least_its_margin_inside(pts, margin):
     poly = fence_polygon(np.array(pts), margin)
@@ -48,8 +48,17 @@ def test_the_fence_keeps_every_planned_point_at_least_its_margin_inside(pts, mar
     for p in pts:
         assert signed_distance_m(poly, np.array(p)) >= margin - 1e-6
     # and it is not needlessly large: the farthest vertex is within margin/cos(22.5°) of some point
+    # (6 points make at most 48 corners, so this is never the bounding-box fallback)
     far = max(min(math.dist(v, p) for p in pts) for v in poly)
     assert far <= margin / math.cos(math.pi / 8) + 1e-6
+
+
+def test_a_round_outline_still_fits_px4s_64_fence_items():
+    angles = np.linspace(0, 2 * math.pi, 400, endpoint=False)
+    circle = 300.0 * np.column_stack([np.cos(angles), np.sin(angles)])
+    poly = fence_polygon(circle, 30.0)
+    assert 3 <= len(poly) <= 60
+    assert all(signed_distance_m(poly, p) >= 30.0 - 1e-6 for p in circle)
 
 
 def test_signed_distance_and_containment_of_a_square():
