@@ -1,7 +1,8 @@
 """The `uavcluster` command: one console script; a subcommand imports only what it needs.
 
-The `sim` subcommand is the launcher of the embedded simulated fleet (the one place `api`
-reaches into `autopilot_sim`, as DESIGN.md allows).
+The `sim` subcommand is the launcher of the embedded simulated fleet, and `payload` of the
+payload component beside a PX4 SITL vehicle (the places `api` reaches into `autopilot_sim`,
+lazily, as DESIGN.md allows for the emulator's launchers).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="uavcluster", description="uav-cluster: one officer, many UAVs")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("sim", help="run simulated PX4 quadrotors (MAVLink over UDP)")
+    payload = sub.add_parser("payload", help="the PM2.5/water payload component (191) beside a PX4 SITL vehicle")
     gcs = sub.add_parser("gcs", help="fly running vehicles: status, group commands, formation flight")
     serve = sub.add_parser("serve", help="the REST API and the GCS (connects to running vehicles)")
     up = sub.add_parser("up", help="the whole stack: simulated fleet + GCS + API (what `make run` starts)")
@@ -41,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
         from autopilot_sim import cli as sim_cli
 
         sim_cli.add_arguments(sim)
+    if command == "payload":
+        from autopilot_sim import payload_cli
+
+        payload_cli.add_arguments(payload)
     if command == "gcs":
         from gcs import cli as gcs_cli
 
@@ -68,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "sim":
         return sim_cli.run(args)
+    if args.command == "payload":
+        return payload_cli.run(args)
     if args.command == "gcs":
         return gcs_cli.run(args)
     if args.command == "serve":

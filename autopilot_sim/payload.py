@@ -109,11 +109,14 @@ class PayloadComponent:
         self.samples_taken = 0
 
     # -- periodic ----------------------------------------------------------------------------
-    def poll(self, now_s: float, boot_ms: int, in_air: bool, pos_ned: np.ndarray | None) -> list:
-        """Heartbeat, PM2.5 and pending list entries due at `now_s` (the vehicle's clock)."""
+    def poll(self, now_s: float, boot_ms: int, in_air: bool, pos_ned: np.ndarray | None,
+             heartbeat_s: float | None = None) -> list:
+        """Heartbeat and PM2.5 readings due at `now_s` (the vehicle's clock; the heartbeat may
+        run on its own clock, `heartbeat_s`, when the vehicle's is not known yet)."""
         out = []
-        if now_s >= self._next_heartbeat_s or now_s < self._next_heartbeat_s - 2.0:
-            self._next_heartbeat_s = now_s + 1.0
+        hb_s = now_s if heartbeat_s is None else heartbeat_s
+        if hb_s >= self._next_heartbeat_s or hb_s < self._next_heartbeat_s - 2.0:
+            self._next_heartbeat_s = hb_s + 1.0
             out.append(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
                                                    M.MAV_STATE_ACTIVE, 3))
         rate = self.params["PLD_PM25_RATE"]
