@@ -104,10 +104,25 @@ async def _formation(gcs: GroundControl, args: argparse.Namespace) -> dict:
     slots = flight.controller.slots(plan.reference(args.duration * args.time_scale))
     err = np.linalg.norm(pos[active] - slots, axis=1)
     await flight.disengage()
+    restored = None
     if not args.no_land:
         await gcs.cluster_rtl(ids)
+        restored = await _restore_after_landing(gcs, ids, 300.0 / max(args.time_scale, 0.1) + 60.0)
     return {"vehicles": ids, "formation": formation.name, "final_error_m": round(float(err.max()), 3),
-            **stats.summary()}
+            "parameters_restored": restored, **stats.summary()}
+
+
+async def _restore_after_landing(gcs: GroundControl, ids: list[int], timeout_s: float) -> bool:
+    """The RTL layers were set for this flight only: put the old values back once everyone is down."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while any(gcs.vehicle(s).armed for s in ids):
+        if asyncio.get_running_loop().time() > deadline:
+            print(f"uavcluster gcs: still flying after {timeout_s:.0f} s; RTL parameters left as set",
+                  file=sys.stderr)
+            return False
+        await asyncio.sleep(0.5)
+    failed = {s: await gcs.restore_params(s) for s in ids}
+    return not any(failed.values())
 
 
 async def _main(args: argparse.Namespace) -> int:
