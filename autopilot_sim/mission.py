@@ -2,6 +2,9 @@
 
 Items are kept exactly as uploaded (MISSION_ITEM_INT fields), so a download returns what was
 uploaded. Positions resolve to the vehicle's local NED frame through a geodetic converter.
+Upload checks follow PX4's MAVLink mission manager (mavlink_mission.cpp,
+parse_mavlink_mission_item): which commands it parses in which frame, and the MISSION_ACK
+result it refuses the others with. What PX4's navigator checks afterwards lives in feasibility.py.
 """
 
 from __future__ import annotations
@@ -12,44 +15,55 @@ from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import common as mavlink
 
-# Commands that fly: the vehicle goes somewhere for them.
-NAV_WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
-NAV_LOITER_UNLIM = mavlink.MAV_CMD_NAV_LOITER_UNLIM
-NAV_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_TIME
-NAV_RETURN_TO_LAUNCH = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
-NAV_LAND = mavlink.MAV_CMD_NAV_LAND
-NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
-NAV_DELAY = mavlink.MAV_CMD_NAV_DELAY
-DO_CHANGE_SPEED = mavlink.MAV_CMD_DO_CHANGE_SPEED
-# The water sampler: MAV_CMD_USER_1, as a mission item or a COMMAND_LONG. param1 = hover
-# seconds while the bottle fills (default 3). Readings go out as NAMED_VALUE_FLOAT.
-CMD_SAMPLE_WATER = mavlink.MAV_CMD_USER_1
+M = mavlink
+NAV_WAYPOINT = M.MAV_CMD_NAV_WAYPOINT
+NAV_LOITER_UNLIM = M.MAV_CMD_NAV_LOITER_UNLIM
+NAV_LOITER_TIME = M.MAV_CMD_NAV_LOITER_TIME
+NAV_RETURN_TO_LAUNCH = M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+NAV_LAND = M.MAV_CMD_NAV_LAND
+NAV_TAKEOFF = M.MAV_CMD_NAV_TAKEOFF
+NAV_DELAY = M.MAV_CMD_NAV_DELAY
+DO_CHANGE_SPEED = M.MAV_CMD_DO_CHANGE_SPEED
+DO_JUMP = M.MAV_CMD_DO_JUMP
+FENCE_POLYGON_INCLUSION = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+FENCE_POLYGON_EXCLUSION = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+FENCE_CIRCLE_INCLUSION = M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION
+FENCE_CIRCLE_EXCLUSION = M.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+FENCE_COMMANDS = frozenset({FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION, FENCE_CIRCLE_INCLUSION,
+                            FENCE_CIRCLE_EXCLUSION})
 
+# The commands this emulator flies; every other accepted command completes at once (PX4 has
+# no camera, gimbal, gripper or winch on this airframe either, and moves on).
 POSITION_COMMANDS = frozenset({NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME, NAV_LAND, NAV_TAKEOFF})
-# Payload commands for hardware this airframe does not carry: accepted and skipped, as PX4
-# does for a missing gimbal or camera.
-IGNORED_COMMANDS = frozenset({
-    mavlink.MAV_CMD_DO_MOUNT_CONTROL,
-    mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
-    mavlink.MAV_CMD_IMAGE_START_CAPTURE,
-    mavlink.MAV_CMD_IMAGE_STOP_CAPTURE,
-    mavlink.MAV_CMD_VIDEO_START_CAPTURE,
-    mavlink.MAV_CMD_VIDEO_STOP_CAPTURE,
-    mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
-    mavlink.MAV_CMD_SET_CAMERA_MODE,
-    mavlink.MAV_CMD_DO_SET_ROI_NONE,
-    mavlink.MAV_CMD_DO_SET_ROI_LOCATION,
-    mavlink.MAV_CMD_DO_VTOL_TRANSITION,
-})
-SUPPORTED_COMMANDS = POSITION_COMMANDS | IGNORED_COMMANDS | {
-    NAV_RETURN_TO_LAUNCH, NAV_DELAY, DO_CHANGE_SPEED, CMD_SAMPLE_WATER,
-}
 
-GLOBAL_FRAMES_ABS = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
-GLOBAL_FRAMES_REL = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+# What PX4 parses with coordinates (MAV_FRAME_GLOBAL*, the _INT frames in MISSION_ITEM_INT).
+GLOBAL_FRAME_COMMANDS = frozenset({
+    NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME, NAV_LAND, NAV_TAKEOFF, M.MAV_CMD_NAV_LOITER_TO_ALT,
+    M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI, M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_NAV_VTOL_TAKEOFF,
+    M.MAV_CMD_NAV_VTOL_LAND, M.MAV_CMD_CONDITION_GATE, M.MAV_CMD_NAV_FENCE_RETURN_POINT, *FENCE_COMMANDS,
+    M.MAV_CMD_NAV_RALLY_POINT, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_AUTOTUNE_ENABLE,
+})
+# What PX4 parses without coordinates (MAV_FRAME_MISSION). Note NAV_DELAY, RTL and
+# DO_CHANGE_SPEED are only accepted here, and SET_CAMERA_ZOOM is not accepted at all.
+MISSION_FRAME_COMMANDS = frozenset({
+    DO_JUMP, M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI, M.MAV_CMD_DO_WINCH, M.MAV_CMD_DO_GRIPPER, DO_CHANGE_SPEED,
+    M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_LAND_START, M.MAV_CMD_DO_TRIGGER_CONTROL, M.MAV_CMD_DO_DIGICAM_CONTROL,
+    M.MAV_CMD_DO_MOUNT_CONFIGURE, M.MAV_CMD_DO_MOUNT_CONTROL, M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+    M.MAV_CMD_SET_CAMERA_FOCUS, M.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, M.MAV_CMD_IMAGE_START_CAPTURE,
+    M.MAV_CMD_IMAGE_STOP_CAPTURE, M.MAV_CMD_VIDEO_START_CAPTURE, M.MAV_CMD_VIDEO_STOP_CAPTURE,
+    M.MAV_CMD_DO_CONTROL_VIDEO, M.MAV_CMD_DO_SET_CAM_TRIGG_DIST, M.MAV_CMD_OBLIQUE_SURVEY,
+    M.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL, M.MAV_CMD_SET_CAMERA_MODE, M.MAV_CMD_SET_CAMERA_SOURCE,
+    M.MAV_CMD_DO_VTOL_TRANSITION, NAV_DELAY, NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_ROI_WPNEXT_OFFSET,
+    M.MAV_CMD_DO_SET_ROI_NONE, M.MAV_CMD_CONDITION_DELAY, M.MAV_CMD_CONDITION_DISTANCE, M.MAV_CMD_DO_SET_ACTUATOR,
+    M.MAV_CMD_DO_AUTOTUNE_ENABLE, M.MAV_CMD_COMPONENT_ARM_DISARM,
+})
+ROI_COMMANDS = frozenset({M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI})
+
+GLOBAL_FRAMES_ABS = frozenset({M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT})
+GLOBAL_FRAMES_REL = frozenset({M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
 GLOBAL_FRAMES = GLOBAL_FRAMES_ABS | GLOBAL_FRAMES_REL
-LOCAL_FRAMES = frozenset({mavlink.MAV_FRAME_LOCAL_NED})
-MISSION_FRAME = mavlink.MAV_FRAME_MISSION
+LOCAL_FRAMES = frozenset({M.MAV_FRAME_LOCAL_NED})  # stored and served back, but PX4 refuses them in uploads
+MISSION_FRAME = M.MAV_FRAME_MISSION
 
 
 @dataclass(frozen=True)
@@ -69,7 +83,7 @@ class MissionItem:
     x: int | float
     y: int | float
     z: float
-    mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION
+    mission_type: int = M.MAV_MISSION_TYPE_MISSION
 
     def with_seq(self, seq: int) -> MissionItem:
         return replace(self, seq=seq)
@@ -80,10 +94,10 @@ class MissionItem:
         return float(self.x), float(self.y)
 
     def has_position(self) -> bool:
+        """False only for NaN coordinates (a legacy float MISSION_ITEM can carry them): PX4 then
+        holds the current horizontal position. 0/0 is a place, 0°N 0°E, and PX4 flies there."""
         lat, lon = self.lat_lon_deg()
-        if self.frame in LOCAL_FRAMES:
-            return not (math.isnan(float(self.x)) or math.isnan(float(self.y)))
-        return not (math.isnan(lat) or math.isnan(lon)) and not (lat == 0 and lon == 0)
+        return not (math.isnan(lat) or math.isnan(lon))
 
 
 GeodeticToLocal = Callable[[float, float, float], tuple[float, float, float]]
@@ -94,8 +108,8 @@ def item_local_target(
 ) -> tuple[float, float, float]:
     """Where a position item sends the vehicle, in its local NED frame.
 
-    Missing coordinates (NaN, or 0/0 in a global frame) mean 'where the vehicle is'; a NaN
-    altitude keeps the current altitude.
+    NaN coordinates mean 'where the vehicle is' and a NaN altitude keeps the current altitude,
+    as PX4's FlightTaskAuto locks the position for a non-finite setpoint.
     """
     north, east, down = current_ned
     if item.frame in LOCAL_FRAMES:
@@ -109,26 +123,56 @@ def item_local_target(
         alt_amsl = item.z + home_alt_amsl_m if item.frame in GLOBAL_FRAMES_REL else item.z
     if item.has_position():
         lat, lon = item.lat_lon_deg()
-        n, e, d = to_local(lat, lon, home_alt_amsl_m if math.isnan(alt_amsl) else alt_amsl)
-        north, east = n, e
-        if not math.isnan(alt_amsl):
-            down = d
-    elif not math.isnan(alt_amsl):
+        north, east, _ = to_local(lat, lon, home_alt_amsl_m)
+    if not math.isnan(alt_amsl):
+        # Altitude apart from the projection, as PX4's -(alt - reference alt): a far target's
+        # tangent-plane 'down' would be the Earth's curvature, not the altitude asked for.
         down = -(alt_amsl - home_alt_amsl_m)
     return north, east, down
 
 
-def validate_items(items: list[MissionItem]) -> str | None:
-    """None if the mission can be flown, else why not (PX4 refuses such an upload)."""
+@dataclass(frozen=True)
+class Rejection:
+    """An upload PX4 refuses: the MISSION_ACK result, and its STATUSTEXT (None: PX4 sends none)."""
+
+    result: int
+    reason: str
+    statustext: str | None = "IGN MISSION_ITEM: Invalid item"
+
+
+def _parse_result(it: MissionItem) -> int:
+    """MAV_MISSION_ACCEPTED if PX4's parser takes the item, else the result it acks with."""
+    if it.frame in GLOBAL_FRAMES:
+        if it.command not in GLOBAL_FRAME_COMMANDS:
+            return M.MAV_MISSION_UNSUPPORTED
+        if it.command in ROI_COMMANDS and int(it.param1) not in (M.MAV_ROI_LOCATION, M.MAV_ROI_NONE):
+            return M.MAV_MISSION_INVALID_PARAM1
+        return M.MAV_MISSION_ACCEPTED
+    if it.frame == MISSION_FRAME:
+        if it.command not in MISSION_FRAME_COMMANDS:
+            return M.MAV_MISSION_UNSUPPORTED
+        if it.command in ROI_COMMANDS and int(it.param1) not in (M.MAV_ROI_NONE, M.MAV_ROI_WPNEXT, M.MAV_ROI_WPINDEX):
+            return M.MAV_MISSION_INVALID_PARAM1
+        return M.MAV_MISSION_ACCEPTED
+    return M.MAV_MISSION_UNSUPPORTED_FRAME
+
+
+def check_upload(items: list[MissionItem], mission_type: int = M.MAV_MISSION_TYPE_MISSION) -> Rejection | None:
+    """None if PX4's mission manager stores this upload, else how it refuses it (first bad item)."""
     for it in items:
-        if it.command not in SUPPORTED_COMMANDS:
-            return f"item {it.seq}: command {it.command} not supported"
-        if it.command in POSITION_COMMANDS and it.frame not in (
-            GLOBAL_FRAMES_ABS | GLOBAL_FRAMES_REL | LOCAL_FRAMES | {MISSION_FRAME}
-        ):
-            return f"item {it.seq}: frame {it.frame} not supported"
-        if it.frame in GLOBAL_FRAMES and it.has_position():
-            lat, lon = it.lat_lon_deg()
-            if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-                return f"item {it.seq}: coordinates out of range"
+        result = _parse_result(it)
+        if result != M.MAV_MISSION_ACCEPTED:
+            return Rejection(result, f"item {it.seq}: command {it.command} in frame {it.frame} not supported")
+        if mission_type == M.MAV_MISSION_TYPE_MISSION and (
+                it.command in FENCE_COMMANDS or it.command == M.MAV_CMD_NAV_RALLY_POINT):
+            return Rejection(M.MAV_MISSION_ERROR, f"item {it.seq}: fence or rally item in a mission", None)
+        if mission_type == M.MAV_MISSION_TYPE_FENCE and it.command in (
+                FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION) and int(it.param1 + 0.5) < 3:
+            return Rejection(M.MAV_MISSION_ERROR, f"item {it.seq}: polygon with fewer than 3 vertices", None)
     return None
+
+
+def validate_items(items: list[MissionItem]) -> str | None:
+    """None if the upload is stored, else why not (the mission type is each item's own)."""
+    rejection = check_upload(items, items[0].mission_type) if items else None
+    return rejection.reason if rejection else None

@@ -35,6 +35,7 @@ _SPECS: list[ParamSpec] = [
     ParamSpec("MPC_ACC_UP_MAX", 4.0, FLOAT, 0.5, 15.0, "Maximum upward acceleration [m/s^2]"),
     ParamSpec("MPC_ACC_DOWN_MAX", 3.0, FLOAT, 0.5, 15.0, "Maximum downward acceleration [m/s^2]"),
     ParamSpec("MPC_JERK_MAX", 8.0, FLOAT, 0.5, 500.0, "Maximum jerk of the smoothed setpoint [m/s^3]"),
+    ParamSpec("MPC_JERK_AUTO", 4.0, FLOAT, 1.0, 80.0, "Auto-mode jerk limit; geofence braking prediction [m/s^3]"),
     ParamSpec("MPC_Z_VEL_MAX_UP", 3.0, FLOAT, 0.5, 8.0, "Maximum ascent velocity [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_DN", 1.5, FLOAT, 0.5, 4.0, "Maximum descent velocity [m/s]"),
     ParamSpec("MPC_TILTMAX_AIR", 45.0, FLOAT, 20.0, 89.0, "Maximum tilt angle in air [deg]"),
@@ -61,7 +62,17 @@ _SPECS: list[ParamSpec] = [
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, FLOAT, 0.0, 200.0, "Takeoff altitude above home [m]"),
     ParamSpec("NAV_ACC_RAD", 10.0, FLOAT, 0.05, 200.0, "Default horizontal acceptance radius [m]"),
     ParamSpec("NAV_MC_ALT_RAD", 0.8, FLOAT, 0.05, 200.0, "Altitude acceptance radius [m]"),
-    ParamSpec("MIS_DIST_1WP", 900.0, FLOAT, -1.0, 10000.0, "Max distance from home to first waypoint [m]"),
+    ParamSpec("MIS_DIST_1WP", 10000.0, FLOAT, -1.0, 100000.0,
+              "First waypoint farther than this from home: a warning, not a rejection; <=0 off [m]"),
+    ParamSpec("MIS_TKO_LAND_REQ", 0, INT32, 0, 5,
+              "Mission must have: 0 nothing, 1 takeoff, 2 landing, 3 both, 4 both or neither, "
+              "5 as 4 on the ground, landing in air"),
+    # Geofence (navigator/geofence_params.c)
+    ParamSpec("GF_ACTION", 2, INT32, 0, 5,
+              "Geofence breach action: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land"),
+    ParamSpec("GF_MAX_HOR_DIST", 0.0, FLOAT, 0.0, 10000.0, "Max horizontal distance from home, 0 off [m]"),
+    ParamSpec("GF_MAX_VER_DIST", 0.0, FLOAT, 0.0, 10000.0, "Max altitude above home, 0 off [m]"),
+    ParamSpec("GF_PREDICT", 0, INT32, 0, 1, "Trigger on the predicted braking point instead of the position"),
     # Return mode
     ParamSpec("RTL_RETURN_ALT", 60.0, FLOAT, 0.0, 150.0, "Return altitude above home [m]"),
     ParamSpec("RTL_DESCEND_ALT", 30.0, FLOAT, 2.0, 100.0, "Loiter altitude above home before landing [m]"),

@@ -157,12 +157,11 @@ class MissionService:
         if len(up.items) < up.count:
             return [self._request(up, now_s)]
         self.upload = None
-        if mtype == M.MAV_MISSION_TYPE_MISSION:
-            problem = mi.validate_items(up.items)
-            if problem:
-                self.vehicle._say(mi.mavlink.MAV_SEVERITY_CRITICAL, f"Mission rejected: {problem}")
-                self._last_completed = (mtype, up.count, M.MAV_MISSION_UNSUPPORTED)
-                return [self._ack(peer, target, M.MAV_MISSION_UNSUPPORTED, mtype)]
+        rejection = mi.check_upload(up.items, mtype)  # PX4's results and texts (mission.py)
+        if rejection:
+            if rejection.statustext:
+                self.vehicle._say(M.MAV_SEVERITY_CRITICAL, rejection.statustext)
+            return [self._ack(peer, target, rejection.result, mtype)]
         self.vehicle.set_mission(up.items, mtype)
         self._last_completed = (mtype, up.count, M.MAV_MISSION_ACCEPTED)
         return [self._ack(peer, target, M.MAV_MISSION_ACCEPTED, mtype)]

@@ -497,7 +497,8 @@ class Vehicle:
     def _run_takeoff(self, now: float) -> None:
         p = self.params
         if self.landed and self._takeoff_alt_m - self.alt_rel_m < 0.2:
-            self._write_setpoint(pos=self.pos_local.copy())  # too low to trigger a takeoff
+            self.fleet.setpoints.motors[self.index] = MOTORS_IDLE  # too low to trigger a takeoff
+            self._write_setpoint(pos=self.pos_local.copy())
             return
         self._write_setpoint(pos=self._hold_ned, speed_up=p["MPC_TKO_SPEED"])
         radius = p["NAV_MC_ALT_RAD"]

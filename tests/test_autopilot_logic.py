@@ -227,35 +227,3 @@ def test_attitude_target_in_offboard_tilts_and_accelerates():
         fleet.run(0.05)
     assert v.vel_ned[0] > 2.0  # accelerating north
     assert abs(v.alt_rel_m - alt0) < 1.0
-
-
-def test_mission_sample_item_hovers_and_reports_the_site():
-    from autopilot_sim import World
-
-    site = {"id": 4, "north_m": 15.0, "east_m": 0.0, "radius_m": 3.0,
-            "periods": {"normal": {"pH": 7.2, "COD": 14.0, "TP": 0.09, "NH3N": 0.4, "DO": 6.1}}}
-    fleet = Fleet(FleetConfig(vehicles=1), World.from_dict({"water_sites": [site]}))
-    v = fleet.vehicles[0]
-
-    def item(seq, cmd, dn, alt, p1=0.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-        lat, lon, _ = fleet.frame.to_geodetic(fleet.origins_ned[:1] + [[dn, 0.0, 0.0]])
-        return mi.MissionItem(seq, frame, cmd, int(seq == 0), 1, p1, 1.0, 0.0, math.nan,
-                              int(round(lat[0] * 1e7)), int(round(lon[0] * 1e7)), alt)
-
-    v.set_mission([item(0, mi.NAV_TAKEOFF, 0, 6), item(1, mi.NAV_WAYPOINT, 15, 6),
-                   item(2, mi.CMD_SAMPLE_WATER, 0, 0, p1=2.0, frame=m.MAV_FRAME_MISSION),
-                   item(3, mi.NAV_LAND, 15, 0)], m.MAV_MISSION_TYPE_MISSION)
-    assert v.set_mode(FlightMode.MISSION).ok and v.arm().ok
-    values, sampled_at = {}, None
-    for _ in range(int(60 / fleet.frame_dt_s)):
-        fleet.run(fleet.frame_dt_s)
-        for ev in v.events:
-            if ev[0] == "named_value" and ev[1] != "PM25":
-                values[ev[1]] = ev[2]
-                sampled_at = sampled_at or fleet.time_s
-        v.events.clear()
-        if not v.armed:
-            break
-    assert values["SITE"] == 4 and values["DO"] == pytest.approx(6.1, rel=0.05)
-    assert v.mission_finished and not v.armed
-    assert math.dist(v.pos_local[:2], (15.0, 0.0)) < 1.0

@@ -212,7 +212,8 @@ def test_mission_download_equals_upload_and_flies_to_landing(gcs_and_sim):
 
 def test_unsupported_mission_command_is_refused_and_nothing_is_stored(gcs_and_sim):
     gcs, _ = gcs_and_sim
-    bad = [{"frame": m.MAV_FRAME_MISSION, "command": m.MAV_CMD_DO_JUMP, "p1": 0, "p2": 1, "p3": 0, "p4": 0,
+    # MAV_CMD_USER_1: stock PX4's mission manager parses no user command (DO_JUMP it does).
+    bad = [{"frame": m.MAV_FRAME_MISSION, "command": m.MAV_CMD_USER_1, "p1": 3, "p2": 0, "p3": 0, "p4": 0,
             "x": 0, "y": 0, "z": 0}]
     assert _upload(gcs, bad) == m.MAV_MISSION_UNSUPPORTED
     assert _download(gcs) == []
