@@ -85,6 +85,7 @@ class MissionExecutor:
         self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
+        self._sampled: set[tuple[int, int]] = set()  # (vehicle, site) whose readings are stored in this run
         self._item_to_wp: dict[int, list[int]] = {}
         self._unsubscribe: Callable[[], None] | None = None
         self._flight: FormationFlight | None = None
@@ -120,7 +121,10 @@ class MissionExecutor:
             if self._working(sysid):
                 self.recorder.sample(SampleRecord(sysid, now, "PM25", float(msg.value), *map(float, pos)))
         elif name == "SITE":
-            self._pending_water[sysid] = {"site": int(round(msg.value)), "pos": pos, "values": {}}
+            site = int(round(msg.value))
+            if (sysid, site) in self._sampled:
+                return  # a sampler that reports a site twice (PX4 repeats MISSION_ITEM_REACHED) counts once
+            self._pending_water[sysid] = {"site": site, "pos": pos, "values": {}}
         elif name in WATER_INDICATORS and sysid in self._pending_water:
             pending = self._pending_water[sysid]
             pending["values"][name] = float(msg.value)
@@ -128,6 +132,7 @@ class MissionExecutor:
                 p = pending["pos"]
                 for k, value in pending["values"].items():
                     self.recorder.sample(SampleRecord(sysid, now, k, value, *map(float, p), site_id=pending["site"]))
+                self._sampled.add((sysid, pending["site"]))
                 del self._pending_water[sysid]
 
     def _working(self, sysid: int) -> bool:

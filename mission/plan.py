@@ -29,7 +29,6 @@ from gcs.ground_control import MissionItem
 M = mavlink
 CMD_SAMPLE_SITE = M.MAV_CMD_NAV_LOITER_TIME  # hover over a site while the payload samples
 LAYER_M = 4.0  # vertical spacing of transit layers
-SAMPLE_ACCEPTANCE_M = 1.0  # the sampler hangs below the UAV: sites are a few metres across
 REL_ALT = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
@@ -84,15 +83,14 @@ class VehicleLeg:
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[0], lon[0], self.transit_alt_m, frame=REL_ALT))
             index.append(-1)
         for k in range(len(wp)):
-            # A sampling waypoint must be reached exactly (PX4's default NAV_ACC_RAD is 10 m): param2.
-            accept = SAMPLE_ACCEPTANCE_M if k + first_waypoint in sample else 0.0
-            items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, param2=accept,
-                                     frame=REL_ALT))
-            index.append(k + first_waypoint)
             if k + first_waypoint in sample:
+                # PX4 flies to the site, then holds its position there for param1 seconds (converging on
+                # the site meanwhile) and reports the item reached when the hover is over.
                 items.append(MissionItem(CMD_SAMPLE_SITE, lat[k], lon[k], self.work_alt_m,
                                          param1=max(self.hover_s, 1.0), frame=REL_ALT))
-                index.append(k + first_waypoint)
+            else:
+                items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[k], lon[k], self.work_alt_m, frame=REL_ALT))
+            index.append(k + first_waypoint)
         done = len(self.waypoints_ne)
         if len(wp) and self.transit_out:
             items.append(MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat[-1], lon[-1], self.transit_alt_m, frame=REL_ALT))

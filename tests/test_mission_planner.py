@@ -81,10 +81,10 @@ def test_water_plan_samples_every_site_once_and_exactly():
         assert not any(it.command == M.MAV_CMD_USER_1 for it in items), "stock PX4 refuses custom commands"
         samples = [k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME]
         assert len(samples) == len(leg.site_ids) and all(items[k].param1 == 4 for k in samples)
-        assert all(items[k - 1].command == M.MAV_CMD_NAV_WAYPOINT and items[k - 1].param2 == 1.0 for k in samples)
-        # the hover is over the site itself
-        assert all((items[k].lat_deg, items[k].lon_deg) == (items[k - 1].lat_deg, items[k - 1].lon_deg)
-                   for k in samples)
+        # the hover is over the site itself, at the work altitude
+        sites = [FRAME.geodetic(np.array([*leg.waypoints_ne[i], 0.0])) for i in leg.sample_at]
+        assert all((items[k].lat_deg, items[k].lon_deg) == pytest.approx((float(a[0]), float(b[0])))
+                   and items[k].alt_m == leg.work_alt_m for k, (a, b, _) in zip(samples, sites, strict=True))
     # resuming at waypoint 1 skips the first site and keeps the rest
     leg = max(plan.legs, key=lambda x: len(x.site_ids))
     resumed = leg.items(FRAME, first_waypoint=1, start_ne=[5.0, 5.0])
