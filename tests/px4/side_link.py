@@ -71,3 +71,28 @@ class SideLink:
                 0.0, 0.0, 0.0, float("nan"), int(round(lat * 1e7)), int(round(lon * 1e7)), alt,
                 M.MAV_MISSION_TYPE_MISSION)
         raise TimeoutError("mission upload did not finish")
+
+    def mode(self, timeout_s: float = 3.0) -> tuple[int, int] | None:
+        """(main, sub) PX4 mode from the next heartbeat of the autopilot."""
+        hb = self._recv(["HEARTBEAT"], timeout_s, lambda m: m.get_srcComponent() == 1)
+        if hb is None:
+            return None
+        return (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+
+    def offboard_fly_away(self, north_m: float, down_m: float, seconds: float) -> bool:
+        """A rogue companion: stream a far position setpoint, switch to OFFBOARD, keep streaming until
+        the autopilot leaves OFFBOARD (the fence's Hold) or the time is up. True if it left."""
+        mask = 0b110111111000  # position only
+        start = time.monotonic()
+        switched = False
+        while time.monotonic() - start < seconds:
+            self.conn.mav.set_position_target_local_ned_send(0, self.target, 1, M.MAV_FRAME_LOCAL_NED, mask,
+                                                             north_m, 0.0, down_m, 0, 0, 0, 0, 0, 0, 0, 0)
+            if not switched and time.monotonic() - start > 1.0:
+                self.conn.mav.command_long_send(self.target, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+                switched = True
+            mode = self.mode(0.1)
+            if switched and mode is not None and mode[0] != 6 and time.monotonic() - start > 4.0:
+                return True
+        return False

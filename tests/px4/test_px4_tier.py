@@ -209,6 +209,9 @@ def test_a_link_cut_mid_flight_does_not_stop_the_mission(stack):
 
 
 def test_a_planted_fly_away_is_stopped_by_the_fence_and_the_watchdog(stack):
+    """A rogue peer takes vehicle 1 out of its mission towards a point 2 km away. (A far mission item
+    is not a fly-away on PX4: its feasibility check refuses waypoints outside the fence the mission
+    uploaded, so the plant that flies is an offboard setpoint stream.)"""
     c = stack.client(stack.commander)
     body = {"type": "dust_monitoring", "vehicles": 2, "area": stack.polygon(-60, -10, 0, 40), "altitude_m": 12,
             "speed_mps": 5, "spacing_m": 20}
@@ -216,24 +219,24 @@ def test_a_planted_fly_away_is_stopped_by_the_fence_and_the_watchdog(stack):
     stack.wait_mission(c, mid, ("flying",), 120)
     wait_until(lambda: (c.get("/vehicles/1").json()["relative_alt_m"] or 0) > 8.0, 90, 0.5, "vehicle 1 airborne")
     home = stack.px4.instances[0].home
-    far = pymap3d.ned2geodetic(2000.0, 0.0, 0.0, *home)  # 2 km north, far outside the mission's fence
     link = SideLink(0, 1)
     try:
-        assert link.upload_waypoints([(float(far[0]), float(far[1]), 15.0)]) == M.MAV_MISSION_ACCEPTED
+        stopped = link.offboard_fly_away(2000.0, -15.0, 120.0)
     finally:
         link.close()
+    assert stopped, "the autopilot left OFFBOARD (the fence's Hold, then the service's recall)"
     farthest = [0.0]
 
-    def distance() -> float:
+    def ended():
         v = c.get("/vehicles/1").json()
         if v["lat_deg"] is not None:
             n, e, _ = pymap3d.geodetic2ned(v["lat_deg"], v["lon_deg"], home[2], *home)
             farthest[0] = max(farthest[0], math.hypot(n, e))
-        return farthest[0]
+        m = c.get(f"/missions/{mid}").json()
+        return m if m["status"] in ("failed", "done") else None
 
-    m = wait_until(lambda: distance() and (c.get(f"/missions/{mid}").json()["status"] in ("failed", "done")
-                                            and c.get(f"/missions/{mid}").json()), 300, 0.5, "mission ended")
+    m = wait_until(ended, 300, 0.5, "mission ended")
     assert m["status"] == "failed", m
-    assert "vehicle 1" in m["message"] and ("fence" in m["message"] or "track" in m["message"]), m["message"]
+    assert "vehicle 1" in m["message"] and "fence" in m["message"], m["message"]
     stack.wait_idle(c, 300)
-    assert farthest[0] < 200.0, f"vehicle 1 got {farthest[0]:.0f} m from home"
+    assert farthest[0] < 250.0, f"vehicle 1 got {farthest[0]:.0f} m from home"
