@@ -8,7 +8,8 @@ it is in the air, and the autopilot's MISSION_ITEM_REACHED.
 
   - HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID);
   - "PM25" at PLD_PM25_RATE Hz while in the air, from the world's field for PLD_PM25_PHASE;
-  - on an item reached within PLD_SITE_RAD metres (horizontally) of a water site: "SITE",
+  - on an item reached within PLD_SITE_RAD metres (horizontally) of a water site and no higher
+    than PLD_REACH_M above it (the hose's reach): "SITE",
     then "pH", "COD", "TP", "NH3N", "DO" for PLD_WATER_PERIOD, and a STATUSTEXT;
   - the parameter protocol for its own component id only (target_component 191), with PX4's
     bytewise INT32 encoding.
@@ -47,6 +48,7 @@ SPECS = {s.name: s for s in (
     Spec("PLD_WATER_PERIOD", 1, INT32, 0, 2),     # water period: 0 flood, 1 normal, 2 dry
     Spec("PLD_PM25_RATE", 2.0, FLOAT, 0.0, 50.0),  # PM2.5 readings per second in the air [Hz]
     Spec("PLD_SITE_RAD", 3.0, FLOAT, 0.0, 100.0),  # horizontal distance to a site for a sample [m]
+    Spec("PLD_REACH_M", 8.0, FLOAT, 0.5, 100.0),  # the sampler's hose reaches the water from this high [m]
 )}
 _PARAM_TYPE = {INT32: M.MAV_PARAM_TYPE_INT32, FLOAT: M.MAV_PARAM_TYPE_REAL32}
 
@@ -143,6 +145,8 @@ class PayloadComponent:
         site = self.world.water_site_within(float(pos_ned[0]), float(pos_ned[1]), self.params["PLD_SITE_RAD"])
         if site is None:
             return []  # a transit waypoint, not a sampling site
+        if -float(pos_ned[2]) > self.params["PLD_REACH_M"]:
+            return []  # passing over the site on a transit layer: the hose does not reach the water
         if not in_air:
             return [_text(M.MAV_SEVERITY_WARNING, f"Sampling failed at site {site.id}: not flying")]
         period = WATER_PERIODS[int(self.params["PLD_WATER_PERIOD"])]

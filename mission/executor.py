@@ -86,6 +86,7 @@ class MissionExecutor:
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
         self._sampled: set[tuple[int, int]] = set()  # (vehicle, site) whose readings are stored in this run
+        self._site_items: dict[int, set[int]] = {}  # vehicle -> indices of its site hovers (NAV_LOITER_TIME)
         self._item_to_wp: dict[int, list[int]] = {}
         self._unsubscribe: Callable[[], None] | None = None
         self._flight: FormationFlight | None = None
@@ -124,6 +125,12 @@ class MissionExecutor:
             site = int(round(msg.value))
             if (sysid, site) in self._sampled:
                 return  # a sampler that reports a site twice (PX4 repeats MISSION_ITEM_REACHED) counts once
+            v = self.gcs.vehicle(sysid)
+            hovers = self._site_items.get(sysid, set())
+            if v.mission_reached not in hovers and v.mission_seq - 1 not in hovers:
+                log.info("vehicle %d: site %d reading outside a site hover (item %d) ignored", sysid, site,
+                         v.mission_seq)
+                return  # e.g. a transit waypoint above the site: the sample belongs to the hover
             self._pending_water[sysid] = {"site": site, "pos": pos, "values": {}}
         elif name in WATER_INDICATORS and sysid in self._pending_water:
             pending = self._pending_water[sysid]
@@ -169,6 +176,7 @@ class MissionExecutor:
             items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
             await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
             self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
+            self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
             v = self.gcs.vehicle(leg.sysid)
             if not v.armed:
                 await self.gcs.arm(leg.sysid)

@@ -57,6 +57,7 @@ def test_heartbeat_and_pm25_rate_on_the_vehicle_clock_only_in_the_air():
 def test_sample_only_within_pld_site_rad_and_for_the_period():
     c = _component()
     assert c.on_item_reached(1, 0, True, np.array([0.0, 0.0, -5.0])) == []  # 6 m away: a transit waypoint
+    assert c.on_item_reached(2, 0, True, np.array([4.0, 0.0, -9.0])) == []  # over it at 9 m: out of the hose's reach
     got = c.on_item_reached(2, 0, True, np.array([4.0, 0.0, -5.0]))  # 2 m: within 3 m
     assert _names(got) == ["SITE", "pH", "COD", "TP", "NH3N", "DO"]
     assert got[0].value == 4 and got[-1].get_type() == "STATUSTEXT" and "site 4" in got[-1].text
@@ -87,8 +88,8 @@ def test_parameter_protocol_for_component_191_only_with_bytewise_int32():
     assert c.handle(unknown, "gcs")[0][1].get_type() == "STATUSTEXT"
     c.handle(m.MAVLink_param_request_list_message(3, COMPID), "gcs")
     listed = {msg.param_id: msg for _p, msg in c.poll_params()}
-    assert set(listed) == {"PLD_PM25_PHASE", "PLD_WATER_PERIOD", "PLD_PM25_RATE", "PLD_SITE_RAD"}
-    assert all(msg.param_count == 4 for msg in listed.values())
+    assert set(listed) == {"PLD_PM25_PHASE", "PLD_WATER_PERIOD", "PLD_PM25_RATE", "PLD_SITE_RAD", "PLD_REACH_M"}
+    assert all(msg.param_count == 5 for msg in listed.values())
     assert listed["PLD_PM25_RATE"].param_type == m.MAV_PARAM_TYPE_REAL32
     read = m.MAVLink_param_request_read_message(3, COMPID, b"", 3)
     assert c.handle(read, "gcs")[0][1].param_id == "PLD_SITE_RAD"
