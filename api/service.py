@@ -25,9 +25,7 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from gcs.control.consensus import Leader, Limits
 from gcs.errors import GcsError
-from gcs.formation_flight import FormationFlight, FormationPlan
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from gcs.obstacle_map import load_geojson
@@ -41,6 +39,7 @@ from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
 from .auth import Principal, authenticate, hash_token
 from .db import Artifact, AuditEntry, Mission, MissionResult, Sample, make_engine, session_factory, utcnow
+from .fleet_commands import fleet_command
 from .metrics import Metrics
 
 log = logging.getLogger("api")
@@ -539,66 +538,7 @@ class Service:
 
     # -- fleet commands ------------------------------------------------------------------------------
     async def fleet_command(self, action: str, sysids: Iterable[int], who: Principal, **params) -> dict[int, dict]:
-        ids = list(dict.fromkeys(int(s) for s in sysids))
-        known = {v.sysid for v in self.gcs.vehicles()}
-        unknown = [s for s in ids if s not in known]
-        if unknown:
-            raise ServiceError(404, f"unknown vehicle {', '.join(map(str, unknown))} "
-                                    f"(known: {', '.join(map(str, sorted(known))) or 'none'})")
-        if action == "formation":
-            outcomes = await self._start_formation(ids, **params)
-        else:
-            kwargs = {"alt_m": params["altitude_m"]} if action == "takeoff" and params.get("altitude_m") else {}
-            if action == "takeoff":
-                action_name = "arm_takeoff"
-            else:
-                action_name = action
-            raw = await self.gcs.group(ids, action_name, **kwargs)
-            outcomes = {s: {"ok": o.ok, "error": o.error or None} for s, o in raw.items()}
-        summary = ", ".join(f"{s}:{'ok' if o['ok'] else o['error']}" for s, o in outcomes.items())
-        self.audit(who, f"fleet.{action}", ",".join(map(str, ids)), params, summary)
-        self.metrics.commands.labels(action).inc()
-        return outcomes
-
-    async def _start_formation(self, ids: list[int], shape: str = "wedge", spacing_m: float = 8.0,
-                               heading_deg: float = 0.0, speed_mps: float = 3.0, duration_s: float = 30.0,
-                               altitude_m: float | None = None) -> dict[int, dict]:
-        from gcs.cli import formation_for
-
-        busy = self.busy()
-        out = {s: {"ok": False, "error": f"busy with mission {busy[s]}"} for s in ids if s in busy}
-        if out:
-            return {s: out.get(s, {"ok": False, "error": "not started: another vehicle is busy"}) for s in ids}
-        not_flying = [s for s in ids if not self.gcs.vehicle(s).in_air]
-        if not_flying:
-            return {s: {"ok": s not in not_flying, "error": "not flying: take off first" if s in not_flying
-                        else "not started: another vehicle is on the ground"} for s in ids}
-        frame = self.frame()
-        pos = np.array([frame.vehicle_origin(self.gcs.vehicle(s)) + self.gcs.vehicle(s).pos_ned_m for s in ids])
-        start = pos.mean(axis=0)
-        if altitude_m:
-            start[2] = -altitude_m
-        heading = math.radians(heading_deg)
-        vel = speed_mps * np.array([math.cos(heading), math.sin(heading), 0.0])
-        plan = FormationPlan(formation_for(shape, len(ids), spacing_m),
-                             lambda t: Leader(start + vel * t, vel, heading),
-                             limits=Limits(along_track_min_mps=None, speed_max_mps=max(2 * speed_mps, 5.0)))
-        flight = FormationFlight(self.gcs, ids, plan, frame, time_scale=self.settings.time_scale)
-
-        async def fly() -> None:
-            try:
-                await flight.run(duration_s / self.settings.time_scale)
-                await flight.disengage()
-            except GcsError as exc:
-                log.warning("formation %s failed: %s", ids, exc)
-            finally:
-                for s in ids:
-                    self.formations.pop(s, None)
-
-        task = asyncio.create_task(fly())
-        for s in ids:
-            self.formations[s] = task
-        return {s: {"ok": True, "error": None} for s in ids}
+        return await fleet_command(self, action, sysids, who, **params)
 
 
 def _mission_or_404(s: Session, mission_id: int) -> Mission:

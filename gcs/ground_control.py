@@ -37,6 +37,12 @@ FORCE_MAGIC = 21196
 NO_ARM_MODES = frozenset({"RTL", "LAND", "PRECLAND"})
 
 
+def rtl_layer_m(k: int, base_alt_m: float, layer_m: float = 5.0) -> float:
+    """Return altitude of the k-th vehicle of a cluster RTL from base_alt_m (the highest vehicle's
+    altitude, or a floor above the obstacles): 3 m above it, then one layer per vehicle."""
+    return float(math.ceil(base_alt_m) + 3.0 + k * layer_m)
+
+
 def _degE7(deg: float) -> int:
     """Degrees to the wire's degE7; no position (NaN) is 0, as PX4 reads it (e.g. a takeoff 'here')."""
     return 0 if math.isnan(deg) else int(round(deg * 1e7))
@@ -468,7 +474,7 @@ class GroundControl:
         outcomes: dict[int, Outcome] = {}
         for k, s in enumerate(ids):
             try:
-                layer = float(math.ceil(base) + 3.0 + k * layer_m)
+                layer = rtl_layer_m(k, base, layer_m)
                 await self.set_param(s, "RTL_RETURN_ALT", layer, remember=True)
                 await self.set_param(s, "RTL_DESCEND_ALT", layer, remember=True)
             except GcsError as exc:

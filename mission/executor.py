@@ -92,7 +92,7 @@ class MissionExecutor:
         self._flight: FormationFlight | None = None
         self._t0 = gcs.now()
         self._time_offset_s = time_offset_s  # a resumed run continues the clock after the samples already stored
-        self.setup = VehicleSetup(gcs, plan, self.frame)
+        self.setup = VehicleSetup(gcs, plan, self.frame, return_floor_m=safe_return_alt_m)
         self.watchdog = ProgressWatchdog()
         self.on_alert = on_alert
 

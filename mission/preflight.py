@@ -1,8 +1,8 @@
 """What a mission sets on its vehicles before they fly, and puts back after they land.
 
 - A geofence on every vehicle (an inclusion polygon around everything the mission flies over,
-  FENCE_MARGIN_M wide, and GF_MAX_VER_DIST as the altitude ceiling): the autopilot stops a
-  fly-away itself, with or without the link.
+  FENCE_MARGIN_M wide, and GF_MAX_VER_DIST as the altitude ceiling above every planned layer and
+  every cluster-RTL layer): the autopilot stops a fly-away itself, with or without the link.
 - RTL layers (RTL_RETURN_ALT, RTL_DESCEND_ALT) so an unplanned return keeps the vehicles on
   separate altitudes.
 - The payload component's settings (PM2.5 phase, water period), only where the payload
@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.errors import GcsError
 from gcs.frames import FleetFrame
 from gcs.geofence import fence_polygon
-from gcs.ground_control import GroundControl
+from gcs.ground_control import GroundControl, rtl_layer_m
 from gcs.upload_checks import distance_m
 
 from .plan import MissionPlan, VehicleLeg
@@ -44,9 +44,17 @@ PAYLOAD_PARAMS = {
 
 
 class VehicleSetup:
-    def __init__(self, gcs: GroundControl, plan: MissionPlan, frame: FleetFrame):
+    def __init__(self, gcs: GroundControl, plan: MissionPlan, frame: FleetFrame, return_floor_m: float = 0.0):
         self.gcs, self.plan, self.frame = gcs, plan, frame
+        self.return_floor_m = return_floor_m  # an unplanned cluster RTL climbs at least this high
         self.fence_ne: np.ndarray | None = None
+
+    def ceiling_m(self) -> float:
+        """Above the highest transit layer and above every layer an unplanned cluster RTL may climb to
+        (gcs.cluster_rtl starts from the higher of the two), with a margin: the fence must stop a
+        fly-away, never the way home."""
+        top = max(leg.transit_alt_m for leg in self.plan.legs)
+        return rtl_layer_m(len(self.plan.legs) - 1, max(top, self.return_floor_m)) + CEILING_MARGIN_M
 
     def build_fence(self, current_ne: dict[int, np.ndarray]) -> np.ndarray:
         """The fence polygon (fleet frame) around every leg, every home and where each vehicle is now."""
@@ -70,7 +78,7 @@ class VehicleSetup:
         """Fence, ceiling, RTL layers and payload settings on every vehicle, concurrently."""
         lat, lon = self._fence_lat_lon()
         vertices = [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)]
-        ceiling = max(leg.transit_alt_m for leg in self.plan.legs) + CEILING_MARGIN_M
+        ceiling = self.ceiling_m()
 
         async def one(leg: VehicleLeg) -> None:
             s = leg.sysid

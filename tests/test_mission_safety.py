@@ -112,3 +112,16 @@ def test_a_reported_breach_is_an_alarm_even_on_track():
     dog = _watchdog()
     alarm = dog.update(1, 0.0, 0, np.array([0.0, 0.0, 1.0]), fence_breach_reported=True)
     assert alarm.kind == "fence" and "geofence breach" in alarm.message
+
+
+def test_the_fence_ceiling_is_above_every_layer_a_cluster_return_may_climb_to():
+    from gcs.ground_control import rtl_layer_m
+    from mission.plan import MissionPlan, VehicleLeg
+    from mission.preflight import VehicleSetup
+
+    legs = [VehicleLeg(s, [[10.0, 0.0]], 20.0, 20.0 + 4 * s, 5.0) for s in range(1, 6)]
+    plan = MissionPlan("dust_monitoring", (30.0, 120.0, 0.0), legs)
+    for floor in (0.0, 50.0):  # no map, and a map whose tallest obstacle asks for 50 m
+        ceiling = VehicleSetup(None, plan, plan.frame, return_floor_m=floor).ceiling_m()
+        highest_start = max(max(leg.transit_alt_m for leg in legs), floor)
+        assert ceiling > max(rtl_layer_m(k, highest_start) for k in range(len(legs))) + 5.0
