@@ -20,6 +20,7 @@ BENCHMARKS = {
     "avoidance": ("bench.bench_avoidance", "the paper's collision-avoidance campaign, methods side by side"),
     "plant": ("bench.bench_plant", "batch plant frame cost, numpy against the numba kernel"),
     "api": ("bench.bench_api", "reads and mission submissions against the running stack"),
+    "fidelity": ("bench.bench_fidelity", "emulator against PX4 SIH: takeoff, offboard step, RTL figures"),
 }
 
 
