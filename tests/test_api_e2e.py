@@ -214,3 +214,49 @@ def test_fleet_commands_and_telemetry(stack):
     audit = c.get("/audit").json()
     assert any(a["action"] == "fleet.takeoff" and a["officer"] == "alice" for a in audit)
     stack.wait_idle(c)
+
+
+def test_a_planted_fly_away_is_stopped_by_the_fence_and_the_watchdog(stack):
+    """A rogue peer on vehicle 1's offboard link reads back the uploaded mission (nothing at 0,0), then
+    takes the vehicle out of its mission towards a point 2 km away: the vehicle's geofence holds it, the
+    service's watchdog raises an alert, brings it home and fails the mission with the reason."""
+    import math
+
+    import pymap3d
+    from websockets.sync.client import connect
+
+    from gcs.upload_checks import has_position
+
+    from .side_link import SideLink
+
+    c = stack.client(stack.commander)
+    ws_url = stack.service.url.replace("http", "ws") + f"/api/v1/telemetry?token={stack.observer}&rate_hz=2"
+    with connect(ws_url) as ws:
+        body = {"type": "dust_monitoring", "vehicles": 2, "area": stack.polygon(-60, -10, 0, 40), "altitude_m": 12,
+                "speed_mps": 5, "spacing_m": 20}
+        mid = c.post("/missions", json=body).json()["id"]
+        stack.wait_mission(c, mid, ("flying",), 60)
+        wait_until(lambda: (c.get("/vehicles/1").json()["relative_alt_m"] or 0) > 8.0, 60, 0.2, "vehicle 1 up")
+        link = SideLink(stack.sim.api_port(0), 1)
+        try:
+            items = link.download_mission()
+            positioned = [it for it in items if has_position(it.command)]
+            for it in positioned:
+                n, e, _ = pymap3d.geodetic2ned(it.x / 1e7, it.y / 1e7, stack.home[2], *stack.home)
+                assert (it.x, it.y) != (0, 0) and math.hypot(n, e) < 500.0, (it.seq, it.command, it.x, it.y)
+            assert link.offboard_fly_away(2000.0, -15.0, 60.0), "the fence took the vehicle out of OFFBOARD"
+        finally:
+            link.close()
+        m = stack.wait_mission(c, mid, ("failed", "done"), 120)
+        assert m["status"] == "failed" and "vehicle 1" in m["message"] and "fence" in m["message"], m
+        alerts = []
+        for _ in range(100):
+            alerts += json.loads(ws.recv(timeout=10)).get("alerts", [])
+            if any(a["vehicle"] == 1 and a["kind"] == "fence" and a["mission_id"] == mid for a in alerts):
+                break
+        else:
+            raise AssertionError(f"no fence alert for vehicle 1 on the WebSocket: {alerts}")
+    v = c.get("/vehicles/1").json()
+    n, e, _ = pymap3d.geodetic2ned(v["lat_deg"], v["lon_deg"], stack.home[2], *stack.home)
+    assert math.hypot(n, e) < 250.0, "held near the fence, not 2 km away"
+    stack.wait_idle(c, 120)

@@ -23,11 +23,11 @@ from gcs.formation_flight import FormationFlight, FormationPlan
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from gcs.upload_checks import has_position
+from tests.side_link import SideLink
 from tests.sitl import wait_until
 from tests.stack import WORLD, Service, Stack, free_tcp_port, officer_token, png_ok, world_home
 
 from .px4_sitl import ENABLE_HINT, GCS_PORT, CuttableRelay, px4_binary, run_px4_fleet
-from .side_link import SideLink
 
 pytestmark = pytest.mark.skipif(px4_binary() is None, reason=ENABLE_HINT)
 N = 3
@@ -112,7 +112,7 @@ def _sites(stack: Stack, ids: list[int]) -> dict:
 
 
 def _no_item_at_null_island(stack: Stack, index: int) -> list:
-    link = SideLink(index, index + 1)
+    link = SideLink.px4(index)
     try:
         items = link.download_mission()
     finally:
@@ -219,7 +219,7 @@ def test_a_planted_fly_away_is_stopped_by_the_fence_and_the_watchdog(stack):
     stack.wait_mission(c, mid, ("flying",), 120)
     wait_until(lambda: (c.get("/vehicles/1").json()["relative_alt_m"] or 0) > 8.0, 90, 0.5, "vehicle 1 airborne")
     home = stack.px4.instances[0].home
-    link = SideLink(0, 1)
+    link = SideLink.px4(0)
     try:
         stopped = link.offboard_fly_away(2000.0, -15.0, 120.0)
     finally:

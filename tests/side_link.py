@@ -1,7 +1,8 @@
-"""A second MAVLink peer of a PX4 SITL instance, on its onboard payload link (UDP 14280+k -> 14030+k).
+"""A second MAVLink peer of a vehicle, beside the service's own GCS link.
 
-The tests read back what the service uploaded (no item may sit at 0,0) and plant a fly-away
-through it, while the service keeps its own GCS link.
+On PX4 SITL it is the onboard payload link of instance k (UDP 14280+k -> 14030+k); on the emulator
+the vehicle's offboard/API link (which answers any peer). The tests read back what the service
+uploaded (no item may sit at 0,0) and plant a fly-away through it.
 """
 
 from __future__ import annotations
@@ -16,12 +17,17 @@ from pymavlink.dialects.v20 import common as M  # noqa: E402
 
 
 class SideLink:
-    def __init__(self, instance_index: int, sysid: int, timeout_s: float = 30.0):
+    def __init__(self, port: int, sysid: int, timeout_s: float = 30.0):
+        """Listen on 127.0.0.1:port, where the vehicle's link sends, and answer it from there."""
         self.target = sysid
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14030 + instance_index}", source_system=200,
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=200,
                                                source_component=190, dialect="common")
-        if self.conn.wait_heartbeat(timeout=timeout_s) is None:
-            raise TimeoutError(f"no heartbeat from PX4 instance {instance_index} on its payload link")
+        if self._recv(["HEARTBEAT"], timeout_s, lambda m: m.get_srcComponent() == 1) is None:
+            raise TimeoutError(f"no heartbeat from vehicle {sysid} on UDP {port}")
+
+    @classmethod
+    def px4(cls, instance_index: int) -> SideLink:
+        return cls(14030 + instance_index, instance_index + 1)
 
     def close(self) -> None:
         self.conn.close()
