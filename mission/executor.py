@@ -187,10 +187,21 @@ class MissionExecutor:
             # The errors already name their vehicle ("vehicle 2: ..."): no second prefix.
             raise MissionError(f"could not start the mission: {'; '.join(bad.values())}")
 
-    def _fence_reported(self, sysid: int) -> bool:
-        """The autopilot said 'geofence' since the run started (PX4 announces every breach)."""
-        start = self._t0
-        return any(t >= start and "fence" in str(text).lower() for t, _sev, text in self.gcs.vehicle(sysid).statustext)
+    def _vehicle_time_s(self, sysid: int) -> float:
+        """The vehicle's own clock (time since boot of its last position): the watchdog's time bounds
+        hold in flight time even when a simulator runs slower than its nominal speed-up."""
+        boot_ms = self.gcs.vehicle(sysid).local_time_boot_ms
+        return boot_ms / 1000.0 if boot_ms > 0 else self.mission_time_s()
+
+    def _fence_report(self, sysid: int) -> str | None:
+        """What the autopilot said about the geofence since the run started: a breach ("Geofence:
+        approaching or outside geofence", "... maximum altitude above Home") or a fence it dropped as
+        invalid ("Geofence invalid, doesn't contain Home position"): either way the mission's fence
+        no longer protects the vehicle."""
+        for t, _sev, text in self.gcs.vehicle(sysid).statustext:
+            if t >= self._t0 and str(text).lower().startswith("geofence"):
+                return str(text).strip()
+        return None
 
     async def _recall(self, alarm: Alarm) -> None:
         """Stop the vehicle where it is, then bring it home on its own layer."""
@@ -215,10 +226,11 @@ class MissionExecutor:
             for s, leg in list(active.items()):
                 v = self.gcs.vehicle(s)
                 wp = self._item_to_wp[s]
-                if v.mode == "MISSION" or self._fence_reported(s):
+                breach = self._fence_report(s)
+                if v.mode == "MISSION" or breach:
                     with contextlib.suppress(GcsError):
-                        alarm = self.watchdog.update(s, self.mission_time_s(), v.mission_seq, self._position(s),
-                                                     fence_breach_reported=self._fence_reported(s))
+                        alarm = self.watchdog.update(s, self._vehicle_time_s(s), v.mission_seq, self._position(s),
+                                                     fence_breach=breach)
                         if alarm is not None:
                             await self._recall(alarm)
                             raise MissionError(f"{alarm.message}; it was stopped and sent home")

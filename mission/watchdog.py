@@ -78,24 +78,27 @@ class ProgressWatchdog:
         self._tracks.pop(sysid, None)
 
     def update(self, sysid: int, t_s: float, seq: int, pos_ne_alt: np.ndarray,
-               fence_breach_reported: bool = False) -> Alarm | None:
-        """Feed one observation of a vehicle flying its mission; returns the first alarm (once)."""
+               fence_breach: str | None = None) -> Alarm | None:
+        """Feed one observation of a vehicle flying its mission; returns the first alarm (once).
+        fence_breach: what the autopilot said about a geofence breach, if it did."""
         tr = self._tracks.get(sysid)
         if tr is None or tr.alarmed:
             return None
         pos = np.asarray(pos_ne_alt, dtype=float)[:3]
         if not np.all(np.isfinite(pos)):
             return None
-        alarm = self._check(sysid, tr, t_s, seq, pos, fence_breach_reported)
+        alarm = self._check(sysid, tr, t_s, seq, pos, fence_breach)
         if alarm is not None:
             tr.alarmed = True
         return alarm
 
     def _check(self, sysid: int, tr: _Track, t_s: float, seq: int, pos: np.ndarray,
-               fence_breach: bool) -> Alarm | None:
+               fence_breach: str | None) -> Alarm | None:
         lim = self.limits
         if fence_breach:
-            return Alarm(sysid, "fence", f"vehicle {sysid}: the autopilot reports a geofence breach")
+            return Alarm(sysid, "fence", f"vehicle {sysid}: the autopilot reports a geofence breach "
+                                         f"({fence_breach.rstrip('.')}) at north {pos[0]:.0f} m, east {pos[1]:.0f} m, "
+                                         f"{pos[2]:.0f} m up")
         if self.fence_ne is not None:
             margin = signed_distance_m(self.fence_ne, pos[:2])
             if margin < lim.fence_near_m:

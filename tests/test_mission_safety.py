@@ -110,8 +110,9 @@ def test_leaving_the_corridor_and_nearing_the_fence_raise_alarms():
 
 def test_a_reported_breach_is_an_alarm_even_on_track():
     dog = _watchdog()
-    alarm = dog.update(1, 0.0, 0, np.array([0.0, 0.0, 1.0]), fence_breach_reported=True)
-    assert alarm.kind == "fence" and "geofence breach" in alarm.message
+    alarm = dog.update(1, 0.0, 0, np.array([0.0, 0.0, 1.0]),
+                       fence_breach="Geofence: approaching or outside geofence")
+    assert alarm.kind == "fence" and "geofence breach (Geofence: approaching or outside geofence)" in alarm.message
 
 
 def test_the_fence_ceiling_is_above_every_layer_a_cluster_return_may_climb_to():
