@@ -37,7 +37,8 @@ STATE_FIELDS = ("pos_ned_m", "vel_ned_mps", "quat_wxyz", "rate_frd_radps", "roto
 CONTROLLER_FIELDS = ("vel_smooth", "acc_smooth", "vel_integral", "yaw_hold", "needs_reset", "acc_cmd",
                      "collective_n", "_vel_des", "_acc_sp", "_yawrate_sp", "_kp", "_ki")
 SETPOINT_FIELDS = ("pos_ned_m", "vel_ned_mps", "acc_ned_mps2", "yaw_rad", "yawrate_radps", "speed_xy_mps",
-                   "speed_up_mps", "speed_down_mps", "attitude_mode", "attitude_quat", "attitude_thrust", "motors")
+                   "speed_up_mps", "speed_down_mps", "attitude_mode", "attitude_quat", "attitude_thrust", "motors",
+                   "smooth", "acc_xy_mps2", "acc_up_mps2", "jerk_mps3", "climb_limit_mps")
 GAIN_FIELDS = ("xy_p", "z_p", "xy_vel_p", "xy_vel_i", "z_vel_p", "z_vel_i", "vel_xy_max_mps", "vel_up_max_mps",
                "vel_down_max_mps", "acc_xy_max_mps2", "acc_up_max_mps2", "acc_down_max_mps2", "jerk_max_mps3",
                "tilt_max_rad", "hover_thrust", "att_p", "rate_max_radps", "rate_bandwidth")
@@ -103,6 +104,7 @@ def advance_plant(outer_at, dt_s,
                   vel_des, acc_sp, yawrate_sp, kp, ki,
                   sp_pos, sp_vel, sp_acc, sp_yaw, sp_yawrate, sp_speed_xy, sp_speed_up, sp_speed_dn,
                   sp_attitude_mode, sp_attitude_quat, sp_attitude_thrust, sp_motors,
+                  sp_smooth, sp_acc_xy, sp_acc_up, sp_jerk, sp_climb_limit,
                   g_xy_p, g_z_p, g_xy_vel_p, g_xy_vel_i, g_z_vel_p, g_z_vel_i, g_vel_xy_max, g_vel_up_max,
                   g_vel_down_max, g_acc_xy_max, g_acc_up_max, g_acc_down_max, g_jerk_max, g_tilt_max,
                   g_hover_thrust, g_att_p, g_rate_max, g_rate_bandwidth,
@@ -139,6 +141,11 @@ def advance_plant(outer_at, dt_s,
     d4 = np.empty(14)
     for i in range(n):
         flying = sp_motors[i] == motors_flying
+        smooth = sp_smooth[i]
+        # CascadedController._traj_limits
+        acc_xy_max = min(g_acc_xy_max[i], sp_acc_xy[i])
+        jerk_max = min(g_jerk_max[i], sp_jerk[i])
+        acc_up_max = min(g_acc_up_max[i], sp_acc_up[i])
         for step in range(outer_at.shape[0]):
             # -- CascadedController._apply_resets
             if needs_reset[i]:
@@ -161,7 +168,7 @@ def advance_plant(outer_at, dt_s,
                 speed_dn = min(sp_speed_dn[i], g_vel_down_max[i])
                 exy0, exy1 = _nan_to_num(ex), _nan_to_num(ey)
                 dxy = np.sqrt(exy0 * exy0 + exy1 * exy1)
-                brake = _braking_speed(dxy, 0.5 * g_acc_xy_max[i], g_jerk_max[i])
+                brake = _braking_speed(dxy, 0.5 * acc_xy_max, jerk_max) if smooth else np.inf
                 cmd_xy = min(min(g_xy_p[i] * dxy, brake), speed_xy)
                 if not np.isnan(ex):  # the numpy code tests the x component only
                     d = max(dxy, 1e-9)
@@ -175,11 +182,12 @@ def advance_plant(outer_at, dt_s,
                     vx, vy = vx * scale, vy * scale
                 ez = _nan_to_num(ez_raw)
                 dz = abs(ez)
-                acc_z = g_acc_up_max[i] if ez < 0 else g_acc_down_max[i]
-                cmd_z = min(g_z_p[i] * dz, _braking_speed(dz, 0.8 * acc_z, g_jerk_max[i])) * _sign(ez)
+                acc_z = acc_up_max if ez < 0 else g_acc_down_max[i]
+                brake_z = _braking_speed(dz, 0.8 * acc_z, jerk_max) if smooth else np.inf
+                cmd_z = min(g_z_p[i] * dz, brake_z) * _sign(ez)
                 vz = ff2 if np.isnan(ez_raw) else ff2 + cmd_z
                 vel_des[i, 0], vel_des[i, 1] = vx, vy
-                vel_des[i, 2] = min(max(vz, -speed_up), speed_dn)
+                vel_des[i, 2] = max(min(vz, speed_dn), -speed_up)
                 for j in range(3):
                     a = sp_acc[i, j]
                     acc_sp[i, j] = 0.0 if np.isnan(a) else a
@@ -188,17 +196,16 @@ def advance_plant(outer_at, dt_s,
                 ki[i, 0], ki[i, 1], ki[i, 2] = g_xy_vel_i[i], g_xy_vel_i[i], g_z_vel_i[i]
 
             # -- jerk- and acceleration-limited smoothing of the velocity setpoint
-            jerk_max = g_jerk_max[i]
             dv0 = vel_des[i, 0] - vel_smooth[i, 0]
             dv1 = vel_des[i, 1] - vel_smooth[i, 1]
             dv2 = vel_des[i, 2] - vel_smooth[i, 2]
             jerk_step = jerk_max * dt_s
             e_xy = np.sqrt(dv0 * dv0 + dv1 * dv1)
-            a_xy = min(min(g_acc_xy_max[i], np.sqrt(2.0 * jerk_max * e_xy)), e_xy / settle)
+            a_xy = min(min(acc_xy_max, np.sqrt(2.0 * jerk_max * e_xy)), e_xy / settle)
             ratio = a_xy / max(e_xy, 1e-9)
             acc_des0, acc_des1 = dv0 * ratio, dv1 * ratio
             a_z = min(np.sqrt(2.0 * jerk_max * abs(dv2)), abs(dv2) / settle)
-            acc_des2 = _sign(dv2) * min(a_z, g_acc_up_max[i] if dv2 < 0 else g_acc_down_max[i])
+            acc_des2 = _sign(dv2) * min(a_z, acc_up_max if dv2 < 0 else g_acc_down_max[i])
             da0 = acc_des0 - acc_smooth[i, 0]
             da1 = acc_des1 - acc_smooth[i, 1]
             da2 = acc_des2 - acc_smooth[i, 2]
@@ -207,36 +214,36 @@ def advance_plant(outer_at, dt_s,
                 scale = jerk_step / max(norm, 1e-12)
                 da0, da1 = da0 * scale, da1 * scale
             da2 = min(max(da2, -jerk_step), jerk_step)
-            acc_smooth[i, 0] += da0
-            acc_smooth[i, 1] += da1
-            acc_smooth[i, 2] += da2
-            for j in range(3):
-                vel_smooth[i, j] += acc_smooth[i, j] * dt_s
+            if smooth:
+                acc_smooth[i, 0] += da0
+                acc_smooth[i, 1] += da1
+                acc_smooth[i, 2] += da2
+                for j in range(3):
+                    vel_smooth[i, j] += acc_smooth[i, j] * dt_s
+            else:  # OFFBOARD: the position loop's output as it is
+                da0 = da1 = da2 = 0.0
+                for j in range(3):
+                    acc_smooth[i, j] = 0.0
+                    vel_smooth[i, j] = vel_des[i, j]
             acc_ff0 = acc_smooth[i, 0] + lag_over_dt * da0 + acc_sp[i, 0]
             acc_ff1 = acc_smooth[i, 1] + lag_over_dt * da1 + acc_sp[i, 1]
             acc_ff2 = acc_smooth[i, 2] + lag_over_dt * da2 + acc_sp[i, 2]
 
-            # -- velocity PI with a small-error integrator
+            # -- velocity PI (the climb limit of the takeoff ramp on the setpoint)
             ve0 = vel_smooth[i, 0] - vel[i, 0]
             ve1 = vel_smooth[i, 1] - vel[i, 1]
-            ve2 = vel_smooth[i, 2] - vel[i, 2]
-            if flying and not sp_attitude_mode[i]:
-                vel_integral[i, 0] += min(max(ve0, -0.3), 0.3) * dt_s
-                vel_integral[i, 1] += min(max(ve1, -0.3), 0.3) * dt_s
-                vel_integral[i, 2] += min(max(ve2, -0.3), 0.3) * dt_s
-            if not flying:
-                for j in range(3):
-                    vel_integral[i, j] = 0.0
-            ac0 = acc_ff0 + kp[i, 0] * ve0 + min(max(ki[i, 0] * vel_integral[i, 0], -4.0), 4.0)
-            ac1 = acc_ff1 + kp[i, 1] * ve1 + min(max(ki[i, 1] * vel_integral[i, 1], -4.0), 4.0)
-            ac2 = acc_ff2 + kp[i, 2] * ve2 + min(max(ki[i, 2] * vel_integral[i, 2], -4.0), 4.0)
+            ve2 = max(vel_smooth[i, 2], -sp_climb_limit[i]) - vel[i, 2]
+            ac0 = acc_ff0 + kp[i, 0] * ve0 + ki[i, 0] * vel_integral[i, 0]
+            ac1 = acc_ff1 + kp[i, 1] * ve1 + ki[i, 1] * vel_integral[i, 1]
+            ac2 = acc_ff2 + kp[i, 2] * ve2 + ki[i, 2] * vel_integral[i, 2]
             acc_cmd[i, 0], acc_cmd[i, 1], acc_cmd[i, 2] = ac0, ac1, ac2
 
             # -- thrust vector with tilt and thrust limits
             mass_est = g_hover_thrust[i] * thrust_max / gravity
             f0 = mass_est * (ac0 - 0.0)
             f1 = mass_est * (ac1 - 0.0)
-            fz = min(mass_est * (ac2 - gravity), -0.1 * mass_est * gravity)
+            fz_min = -0.1 * mass_est * gravity
+            fz = min(mass_est * (ac2 - gravity), fz_min)
             fxy_max = -fz * np.tan(g_tilt_max[i])
             norm = np.sqrt(f0 * f0 + f1 * f1)
             if norm > fxy_max:
@@ -249,6 +256,26 @@ def advance_plant(outer_at, dt_s,
             if norm > room:
                 scale = room / max(norm, 1e-12)
                 f0, f1 = f0 * scale, f1 * scale
+
+            # -- CascadedController._integrate: PX4's integrator with its anti-windup
+            e2 = ve2
+            if (fz >= fz_min and e2 >= 0.0) or (fz <= -f_cap and e2 <= 0.0):
+                e2 = 0.0
+            made0, made1 = f0 / mass_est, f1 / mass_est
+            arw = 2.0 / kp[i, 0] if ac0 * ac0 + ac1 * ac1 > made0 * made0 + made1 * made1 else 0.0
+            e0 = ve0 - arw * (ac0 - made0)
+            e1 = ve1 - arw * (ac1 - made1)
+            if flying and not sp_attitude_mode[i]:
+                vel_integral[i, 0] = vel_integral[i, 0] + e0 * dt_s
+                vel_integral[i, 1] = vel_integral[i, 1] + e1 * dt_s
+                vel_integral[i, 2] = vel_integral[i, 2] + e2 * dt_s
+            elif not flying:
+                for j in range(3):
+                    vel_integral[i, j] = 0.0
+            vz_int = ki[i, 2] * vel_integral[i, 2]
+            if abs(vz_int) > gravity:
+                vel_integral[i, 2] = _sign(vz_int) * gravity / max(ki[i, 2], 1e-12)
+
             collective = np.sqrt(f0 * f0 + f1 * f1 + fz * fz)
             zb0, zb1, zb2 = -f0 / collective, -f1 / collective, -fz / collective
 

@@ -61,6 +61,7 @@ class BatchPlant:
         self.controller = CascadedController(self.airframe, n)
         self.setpoints = Setpoints.idle(n)
         self.setpoints.motors[:] = MOTORS_FLYING
+        self.setpoints.smooth[:] = False  # OFFBOARD: no trajectory generator, as Fleet's flight task
         self.state = FleetState.at_rest(np.zeros((n, 3)))
         self.accel_ned_mps2 = np.zeros((n, 3))
         self.time_s = 0.0

@@ -67,6 +67,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no payload component (191) in the emulator: run `uavcluster payload` beside it instead")
     p.add_argument("--physics-hz", type=float, default=250.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", action="store_true",
+                   help="PX4 SIH-like estimator noise on reported position, velocity (SIM_EST_NOISE=1, --seed)")
     p.add_argument("--wind", default="0,0,0", help="steady wind N,E,D in m/s")
     p.add_argument("--disturbance", type=float, default=None,
                    help="F of the per-axis disturbance F*sin(t) in m/s^2 (paper: 0.6)")
@@ -88,7 +90,8 @@ def build_server(args: argparse.Namespace) -> SimServer:
     config = FleetConfig(
         vehicles=args.vehicles, sysid_base=args.sysid_base, physics_hz=args.physics_hz, seed=args.seed,
         wind_ned_mps=wind,
-        disturbance_mps2=args.disturbance, param_overrides=dict(args.param),
+        disturbance_mps2=args.disturbance,
+        param_overrides={**({"SIM_EST_NOISE": 1.0} if getattr(args, "noise", False) else {}), **dict(args.param)},
     )
     local = args.local_port_base
     if local is None:

@@ -58,6 +58,18 @@ class Setpoints:
     attitude_quat: np.ndarray  # (N,4)
     attitude_thrust: np.ndarray  # (N,) 0..1
     motors: np.ndarray  # int: 0 off, 1 idle (armed on ground), 2 flying
+    # PX4's flight-task layer (fleet.py sets these per mode; inf/True: the gains' limits).
+    # smooth False is OFFBOARD: PX4 feeds trajectory_setpoint from MAVLink straight into
+    # PositionControl (MulticopterPositionControl.cpp:441), no trajectory generator, no
+    # braking profile: a position step is a P-loop step limited only by speed and tilt.
+    smooth: np.ndarray  # bool
+    acc_xy_mps2: np.ndarray  # trajectory's horizontal acceleration cap (auto modes: MPC_ACC_HOR)
+    acc_up_mps2: np.ndarray  # trajectory's upward acceleration cap (takeoff: MPC_TKO_SPEED/MPC_TKO_RAMP_T)
+    jerk_mps3: np.ndarray  # trajectory's jerk cap (auto modes: MPC_JERK_AUTO)
+    # Upward velocity limit of the velocity loop itself, under the trajectory: PX4's takeoff ramp
+    # (Takeoff.cpp updateRamp) starts it at -g/MPC_Z_VEL_P_ACC (negative: pressed down) and
+    # raises it over MPC_TKO_RAMP_T; inf outside that ramp.
+    climb_limit_mps: np.ndarray
 
     @classmethod
     def idle(cls, n: int) -> Setpoints:
@@ -77,6 +89,11 @@ class Setpoints:
             attitude_quat=quat,
             attitude_thrust=np.zeros(n),
             motors=np.zeros(n, dtype=np.int8),
+            smooth=np.ones(n, dtype=bool),
+            acc_xy_mps2=np.full(n, np.inf),
+            acc_up_mps2=np.full(n, np.inf),
+            jerk_mps3=np.full(n, np.inf),
+            climb_limit_mps=np.full(n, np.inf),
         )
 
 
@@ -149,11 +166,13 @@ class CascadedController:
         speed_xy = np.minimum(sp.speed_xy_mps, g.vel_xy_max_mps)
         speed_up = np.minimum(sp.speed_up_mps, g.vel_up_max_mps)
         speed_dn = np.minimum(sp.speed_down_mps, g.vel_down_max_mps)
+        acc_xy, jerk = self._traj_limits(sp, g)
 
-        # Horizontal: P near the target, a braking profile sqrt(2 a d) far away, capped speed.
+        # Horizontal: P near the target, a braking profile sqrt(2 a d) far away (auto modes' smooth
+        # trajectory; none in OFFBOARD), capped speed.
         exy = np.nan_to_num(pos_err[:, :2])
         dxy = np.linalg.norm(exy, axis=1)
-        brake = _braking_speed(dxy, 0.5 * g.acc_xy_max_mps2, g.jerk_max_mps3)
+        brake = np.where(sp.smooth, _braking_speed(dxy, 0.5 * acc_xy, jerk), np.inf)
         cmd_xy = np.minimum(np.minimum(g.xy_p * dxy, brake), speed_xy)
         dir_xy = exy / np.maximum(dxy, 1e-9)[:, None]
         vel_xy = ff[:, :2] + dir_xy * cmd_xy[:, None]
@@ -163,11 +182,41 @@ class CascadedController:
 
         ez = np.nan_to_num(pos_err[:, 2])
         dz = np.abs(ez)
-        acc_z = np.where(ez < 0, g.acc_up_max_mps2, g.acc_down_max_mps2)
-        cmd_z = np.minimum(g.z_p * dz, _braking_speed(dz, 0.8 * acc_z, g.jerk_max_mps3)) * np.sign(ez)
+        acc_z = np.where(ez < 0, np.minimum(g.acc_up_max_mps2, sp.acc_up_mps2), g.acc_down_max_mps2)
+        brake_z = np.where(sp.smooth, _braking_speed(dz, 0.8 * acc_z, jerk), np.inf)
+        cmd_z = np.minimum(g.z_p * dz, brake_z) * np.sign(ez)
         vel_z = np.where(np.isnan(pos_err[:, 2]), ff[:, 2], ff[:, 2] + cmd_z)
-        vel_z = np.clip(vel_z, -speed_up, speed_dn)
+        # PX4's constrain(v, -up, down) order: a negative upward limit (the takeoff ramp) wins.
+        vel_z = np.maximum(np.minimum(vel_z, speed_dn), -speed_up)
         return np.column_stack([vel_xy, vel_z])
+
+    @staticmethod
+    def _traj_limits(sp: Setpoints, g: Gains) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal acceleration and jerk of the smoothed setpoint: the gains' (MPC_ACC_HOR_MAX,
+        MPC_JERK_MAX) unless the mode asks for less."""
+        return np.minimum(g.acc_xy_max_mps2, sp.acc_xy_mps2), np.minimum(g.jerk_max_mps3, sp.jerk_mps3)
+
+    def _integrate(self, vel_err: np.ndarray, acc_cmd: np.ndarray, acc_xy_made: np.ndarray, z_at_max: np.ndarray,
+                   z_at_min: np.ndarray, kp: np.ndarray, ki: np.ndarray, integrate: np.ndarray, flying: np.ndarray,
+                   dt_s: float) -> None:
+        """PX4's velocity integrator (PositionControl.cpp _velocityControl): the whole error, with
+        anti-windup. Vertically it stops while the thrust is saturated in the error's direction and
+        is bounded to +-g; horizontally, while the tilt or thrust limit cuts the command, the error
+        is reduced by 2/P times the acceleration that was asked for but not produced (tracking
+        anti-windup), so a saturated step unwinds the integrator instead of winding it up.
+        Frozen under attitude setpoints, zero on the ground."""
+        e = vel_err.copy()
+        e[:, 2] = np.where((z_at_min & (e[:, 2] >= 0.0)) | (z_at_max & (e[:, 2] <= 0.0)), 0.0, e[:, 2])
+        asked2 = (acc_cmd[:, :2] ** 2).sum(axis=1)
+        made2 = (acc_xy_made**2).sum(axis=1)
+        arw = np.where(asked2 > made2, 2.0 / kp[:, 0], 0.0)[:, None]
+        e[:, :2] = e[:, :2] - arw * (acc_cmd[:, :2] - acc_xy_made)
+        self.vel_integral = np.where(integrate[:, None], self.vel_integral + e * dt_s,
+                                     np.where(flying[:, None], self.vel_integral, 0.0))
+        vz_int = ki[:, 2] * self.vel_integral[:, 2]
+        self.vel_integral[:, 2] = np.where(np.abs(vz_int) > GRAVITY_MPS2,
+                                           np.sign(vz_int) * GRAVITY_MPS2 / np.maximum(ki[:, 2], 1e-12),
+                                           self.vel_integral[:, 2])
 
     def compute(self, s: FleetState, sp: Setpoints, g: Gains, dt_s: float, outer: bool = True) -> np.ndarray:
         """Rotor thrust commands (N,4) in newtons.
@@ -190,46 +239,48 @@ class CascadedController:
         # generator: the acceleration ramps at most at MPC_JERK_MAX and is already easing off
         # when the velocity error reaches zero (a = sqrt(2 j e)), so the setpoint never overshoots.
         dv = self._vel_des - self.vel_smooth
-        jerk_step = g.jerk_max_mps3 * dt_s
+        acc_xy_max, jerk_max = self._traj_limits(sp, g)
+        jerk_step = jerk_max * dt_s
         e_xy = np.sqrt((dv[:, :2] ** 2).sum(axis=1))
         # sqrt(2 j e) is infinitely steep at e = 0 and would chatter; a linear zone settles it.
-        a_xy = np.minimum(np.minimum(g.acc_xy_max_mps2, np.sqrt(2.0 * g.jerk_max_mps3 * e_xy)),
-                          e_xy / SETTLE_TIME_S)
+        a_xy = np.minimum(np.minimum(acc_xy_max, np.sqrt(2.0 * jerk_max * e_xy)), e_xy / SETTLE_TIME_S)
         acc_des = np.empty_like(dv)
         acc_des[:, :2] = dv[:, :2] * (a_xy / np.maximum(e_xy, 1e-9))[:, None]
-        a_z = np.minimum(np.sqrt(2.0 * g.jerk_max_mps3 * np.abs(dv[:, 2])), np.abs(dv[:, 2]) / SETTLE_TIME_S)
-        acc_des[:, 2] = np.sign(dv[:, 2]) * np.minimum(a_z, np.where(dv[:, 2] < 0, g.acc_up_max_mps2,
-                                                                     g.acc_down_max_mps2))
+        a_z = np.minimum(np.sqrt(2.0 * jerk_max * np.abs(dv[:, 2])), np.abs(dv[:, 2]) / SETTLE_TIME_S)
+        acc_up = np.minimum(g.acc_up_max_mps2, sp.acc_up_mps2)
+        acc_des[:, 2] = np.sign(dv[:, 2]) * np.minimum(a_z, np.where(dv[:, 2] < 0, acc_up, g.acc_down_max_mps2))
         d_acc = acc_des - self.acc_smooth
         jerk = np.empty_like(d_acc)
         jerk[:, :2] = _clip_norm(d_acc[:, :2], jerk_step)
         jerk[:, 2] = np.clip(d_acc[:, 2], -jerk_step, jerk_step)
-        self.acc_smooth += jerk
-        self.vel_smooth += self.acc_smooth * dt_s
+        # OFFBOARD (smooth False): the setpoint is the position loop's output as it is.
+        raw = ~sp.smooth[:, None]
+        jerk = np.where(raw, 0.0, jerk)
+        self.acc_smooth = np.where(raw, 0.0, self.acc_smooth + jerk)
+        self.vel_smooth = np.where(raw, self._vel_des, self.vel_smooth + self.acc_smooth * dt_s)
         # Lead the feed-forward by the tilt response time, so the airframe's acceleration
         # (which lags the command while it tilts) arrives when the setpoint wants it.
         acc_ff = self.acc_smooth + (ATTITUDE_LAG_S / dt_s) * jerk + self._acc_sp
 
-        vel_err = self.vel_smooth - s.vel_ned_mps
+        vel_sp = self.vel_smooth.copy()
+        vel_sp[:, 2] = np.maximum(vel_sp[:, 2], -sp.climb_limit_mps)  # the takeoff ramp, see Setpoints
+        vel_err = vel_sp - s.vel_ned_mps
         kp, ki = self._kp, self._ki
-        integrate = flying & ~sp.attitude_mode
-        # Integrate only small errors: the integrator is for steady disturbances (wind, a wrong
-        # hover thrust), and winding it up during a manoeuvre's transient causes overshoot.
-        self.vel_integral[integrate] += np.clip(vel_err[integrate], -0.3, 0.3) * dt_s
-        self.vel_integral[~flying] = 0.0
-        i_term = np.clip(ki * self.vel_integral, -4.0, 4.0)
-        acc_cmd = acc_ff + kp * vel_err + i_term
+        acc_cmd = acc_ff + kp * vel_err + ki * self.vel_integral
         self.acc_cmd = acc_cmd
 
         # Thrust vector: the controller's mass estimate comes from the hover-thrust parameter.
         mass_est = g.hover_thrust * af.thrust_max_n / GRAVITY_MPS2
         f = mass_est[:, None] * (acc_cmd - np.array([0.0, 0.0, GRAVITY_MPS2]))
-        fz = np.minimum(f[:, 2], -0.1 * mass_est * GRAVITY_MPS2)  # always some upward thrust
+        fz_min = -0.1 * mass_est * GRAVITY_MPS2
+        fz = np.minimum(f[:, 2], fz_min)  # always some upward thrust
         fxy_max = -fz * np.tan(g.tilt_max_rad)
         fxy = _clip_norm(f[:, :2], fxy_max)
         f_cap = 0.95 * af.thrust_max_n
         fz = np.maximum(fz, -f_cap)  # vertical first, horizontal gets what is left
         fxy = _clip_norm(fxy, np.sqrt(np.maximum(f_cap**2 - fz**2, 0.0)))
+        self._integrate(vel_err, acc_cmd, fxy / mass_est[:, None], fz <= -f_cap, fz >= fz_min, kp, ki,
+                        flying & ~sp.attitude_mode, flying, dt_s)
         f = np.empty((n, 3))
         f[:, :2] = fxy
         f[:, 2] = fz

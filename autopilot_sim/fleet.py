@@ -14,9 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .controller import MOTORS_FLYING, CascadedController, Gains, Setpoints
+from .controller import MOTORS_FLYING, MOTORS_IDLE, CascadedController, Gains, Setpoints
 from .errors import SimError
+from .estimator_noise import EstimatorNoise
 from .geo import LocalFrame
+from .modes import FlightMode
 from .params import ParamStore
 from .physics import GRAVITY_MPS2, Airframe, FleetState, QuadrotorDynamics
 from .vehicle import SEV_EMERGENCY, Vehicle
@@ -24,6 +26,10 @@ from .world import World
 
 log = logging.getLogger("autopilot_sim")
 MAX_SYSID = 250  # PX4 accepts MAV_SYS_ID 1..250; 255 and 245 are the usual GCS ids
+AUTO_FLIGHT_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.LOITER, FlightMode.MISSION, FlightMode.RTL,
+                               FlightMode.LAND})
+# mc_pos_control/Takeoff: disarmed, spooling up, ready, ramping the climb limit up, flying.
+TKO_DISARMED, TKO_SPOOLUP, TKO_READY, TKO_RAMPUP, TKO_FLIGHT = range(5)
 
 
 @dataclass
@@ -108,6 +114,11 @@ class Fleet:
         self.battery_remaining = np.ones(n)
         self.wind = np.tile(np.asarray(config.wind_ned_mps, dtype=float), (n, 1))
         self.crash_count = 0
+        self.takeoff_state = np.full(n, TKO_DISARMED, dtype=np.int8)
+        self._tko_progress = np.zeros(n)
+        self._spoolup_from_s = np.zeros(n)
+        # Its own generator: switching the noise on leaves every other random draw unchanged.
+        self.noise = EstimatorNoise(n, np.random.default_rng([config.seed, 0xE5]))
 
     # -- helpers -------------------------------------------------------------------------------
     @property
@@ -124,6 +135,7 @@ class Fleet:
         self._hover_a = np.array([s["SIM_HOVER_AMPS"] for s in stores])
         self._capacity_mah = np.array([max(s["BAT1_CAPACITY"], 1.0) for s in stores])
         self._dist_f = np.array([s["SIM_DIST_F"] for s in stores])
+        self._noise_scale = np.array([s["SIM_EST_NOISE"] for s in stores])
         self._param_versions = versions
 
     def battery_voltage_v(self) -> np.ndarray:
@@ -174,6 +186,71 @@ class Fleet:
         self._check_collisions()
         for v, resting in zip(self.vehicles, self.resting, strict=True):
             v.update(bool(resting))
+            self._flight_task(v)
+        self.noise.advance(self.frame_dt_s, self._noise_scale)
+
+    def _flight_task(self, v: Vehicle) -> None:
+        """What PX4 puts between a mode's target and the position controller, per vehicle.
+
+        Trajectory limits: the auto modes' smooth trajectory uses MPC_ACC_HOR and MPC_JERK_AUTO
+        (FlightTaskAuto.cpp:696-698), not the manual-mode maxima; a takeoff below MPC_LAND_ALT1
+        climbs at MPC_TKO_SPEED with its acceleration capped at MPC_TKO_SPEED/MPC_TKO_RAMP_T,
+        above it at MPC_Z_V_AUTO_UP (FlightTaskAuto.cpp:712-731). OFFBOARD has no trajectory.
+        Then the takeoff handling of mc_pos_control (Takeoff.cpp, MulticopterPositionControl.cpp:
+        485-527): motors stay at idle for COM_SPOOLUP_TIME after arming and until the mode wants
+        to climb; then the velocity loop's climb limit ramps from -g/MPC_Z_VEL_P_ACC to
+        MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T.
+        """
+        i, p, sp = v.index, v.params, self.setpoints
+        mode = v.mode
+        sp.smooth[i] = mode != FlightMode.OFFBOARD
+        auto = mode in AUTO_FLIGHT_MODES
+        sp.acc_xy_mps2[i] = p["MPC_ACC_HOR"] if auto else np.inf
+        sp.jerk_mps3[i] = p["MPC_JERK_AUTO"] if auto else np.inf
+        sp.acc_up_mps2[i] = np.inf
+        if mode == FlightMode.TAKEOFF:
+            if v.alt_rel_m < p["MPC_LAND_ALT1"]:
+                ramp_t = max(p["MPC_TKO_RAMP_T"], 1e-3)
+                sp.acc_up_mps2[i] = p["MPC_TKO_SPEED"] / ramp_t
+            else:
+                sp.speed_up_mps[i] = p["MPC_Z_V_AUTO_UP"]
+
+        state = self.takeoff_state[i]
+        want = sp.motors[i] == MOTORS_FLYING
+        if not v.armed:
+            state = TKO_DISARMED
+        else:
+            if state == TKO_DISARMED:
+                state = TKO_SPOOLUP
+                self._spoolup_from_s[i] = self.time_s
+            if state < TKO_RAMPUP and not v.landed:
+                state = TKO_FLIGHT  # armed in the air (a benchmark's start): nothing to ramp
+            if state == TKO_SPOOLUP and self.time_s - self._spoolup_from_s[i] >= p["COM_SPOOLUP_TIME"] - 1e-9:
+                state = TKO_READY
+            if state == TKO_READY and want:
+                state = TKO_RAMPUP
+                self._tko_progress[i] = 0.0
+            if state == TKO_RAMPUP:
+                ramp_t = p["MPC_TKO_RAMP_T"]
+                step = self.frame_dt_s / ramp_t if ramp_t > self.frame_dt_s else 1.0
+                self._tko_progress[i] += step
+                if self._tko_progress[i] >= 1.0:
+                    state = TKO_FLIGHT
+            if state == TKO_FLIGHT and v.landed and not want:
+                state = TKO_READY
+        self.takeoff_state[i] = state
+        if state < TKO_RAMPUP and want:
+            sp.motors[i] = MOTORS_IDLE
+        if state == TKO_RAMPUP:
+            vz_init = -GRAVITY_MPS2 / max(p["MPC_Z_VEL_P_ACC"], 0.01)
+            sp.climb_limit_mps[i] = vz_init + self._tko_progress[i] * (p["MPC_Z_VEL_MAX_UP"] - vz_init)
+        else:
+            sp.climb_limit_mps[i] = np.inf
+
+    def estimated_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity as the vehicles' estimators report them (NED, world frame):
+        the true state plus SIM_EST_NOISE times the estimator noise (zero when off)."""
+        return self.noise.apply(self.state.pos_ned_m, self.state.vel_ned_mps)
 
     def start_airborne(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None) -> None:
         """Put every vehicle in the air at the given world positions (and velocities), armed
@@ -182,7 +259,6 @@ class Fleet:
         The vehicles keep their local origins (spawn points); their next offboard setpoint
         takes over from here.
         """
-        from .modes import FlightMode
         from .vehicle import OffboardTarget
 
         pos = np.asarray(pos_ned_m, dtype=float).reshape(self.count, 3)
@@ -202,7 +278,9 @@ class Fleet:
                                                  np.nan, self.time_s))
             v.mode = FlightMode.OFFBOARD
             self.controller.reset(v.index)
+            self.setpoints.smooth[v.index] = False
         self.resting[:] = False
+        self.takeoff_state[:] = TKO_FLIGHT
 
     # -- collisions ----------------------------------------------------------------------------
     def _check_collisions(self) -> None:

@@ -47,6 +47,9 @@ _SPECS: list[ParamSpec] = [
     ParamSpec("MPC_Z_VEL_P_ACC", 4.0, FLOAT, 2.0, 15.0, "Vertical velocity P gain [1/s]"),
     ParamSpec("MPC_Z_VEL_I_ACC", 2.0, FLOAT, 0.2, 3.0, "Vertical velocity I gain [1/s^2]"),
     ParamSpec("MPC_TKO_SPEED", 1.5, FLOAT, 1.0, 5.0, "Takeoff climb rate [m/s]"),
+    ParamSpec("MPC_TKO_RAMP_T", 3.0, FLOAT, 0.0, 5.0, "Takeoff ramp time: climb limit from -g/MPC_Z_VEL_P_ACC up [s]"),
+    ParamSpec("MPC_Z_V_AUTO_UP", 3.0, FLOAT, 0.5, 8.0, "Auto-mode ascent velocity [m/s]"),
+    ParamSpec("COM_SPOOLUP_TIME", 1.0, FLOAT, 0.0, 5.0, "Motor spool-up time after arming before a takeoff [s]"),
     ParamSpec("MPC_LAND_SPEED", 0.7, FLOAT, 0.6, 4.0, "Landing descend rate [m/s]"),
     ParamSpec("MPC_LAND_ALT1", 10.0, FLOAT, 0.0, 122.0, "Altitude to start slowing down for landing [m]"),
     ParamSpec("MPC_LAND_ALT2", 5.0, FLOAT, 0.0, 122.0, "Altitude below which land speed applies [m]"),
@@ -103,6 +106,8 @@ _SPECS: list[ParamSpec] = [
     ParamSpec("SYS_AUTOSTART", 4001, INT32, 0, 9999999, "Airframe (4001 generic quadcopter)"),
     # Emulator-only
     ParamSpec("SIM_HOVER_AMPS", 18.0, FLOAT, 0.0, 200.0, "Battery current at hover thrust [A]"),
+    ParamSpec("SIM_EST_NOISE", 0.0, FLOAT, 0.0, 10.0,
+              "Estimator noise on position/velocity telemetry, times PX4 SIH's hover level; 0 off"),
     ParamSpec("SIM_DIST_F", 0.0, FLOAT, 0.0, 10.0, "Disturbance amplitude F of F*sin(t) per axis [m/s^2]"),
 ]
 

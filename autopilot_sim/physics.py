@@ -21,16 +21,26 @@ GRAVITY_MPS2 = 9.80665
 
 @dataclass(frozen=True)
 class Airframe:
-    """Physical constants of one quadrotor (an Iris-like 1.5 kg X quad by default)."""
+    """Physical constants of one quadrotor: PX4 SITL SIH's quadx by default, the airframe the
+    emulator is measured against (`uavcluster bench fidelity`).
 
-    mass_kg: float = 1.5
-    inertia_kgm2: tuple[float, float, float] = (0.029, 0.029, 0.055)
-    arm_length_m: float = 0.25
-    rotor_thrust_max_n: float = 7.36  # per rotor: thrust-to-weight 2.0
-    rotor_torque_coeff_m: float = 0.016  # yaw reaction torque per newton of thrust
-    motor_time_constant_s: float = 0.02
-    drag_linear_nspm: float = 0.25  # N per (m/s) of airspeed
-    drag_quadratic_ns2pm2: float = 0.02  # N per (m/s)^2
+    simulator_sih/sih_params.c: SIH_MASS 1 kg, SIH_IXX/IYY/IZZ 0.025/0.025/0.030 kg m^2,
+    SIH_T_MAX 5 N per rotor (thrust-to-weight 2.04, hover at 49 %), SIH_Q_MAX 0.1 N m (yaw
+    torque 0.02 m per newton), SIH_L_ROLL = SIH_L_PITCH 0.2 m (rotors at +-0.2, +-0.2 m, an
+    arm of 0.2 sqrt 2), SIH_T_TAU 0.05 s rotor lag and SIH_KDV 1 N/(m/s) of purely linear drag
+    (sih.cpp:329 `_Fa_E = -_KDV * _v_E`). The drag matters most: at 45 deg of tilt it caps
+    level flight at g tan(45 deg) / (KDV/m) = 9.8 m/s, which is why PX4 SIH peaks near 8 m/s
+    on a 20 m step and never reaches MPC_XY_VEL_MAX.
+    """
+
+    mass_kg: float = 1.0
+    inertia_kgm2: tuple[float, float, float] = (0.025, 0.025, 0.030)
+    arm_length_m: float = 0.2 * 2**0.5
+    rotor_thrust_max_n: float = 5.0
+    rotor_torque_coeff_m: float = 0.02  # yaw reaction torque per newton of thrust
+    motor_time_constant_s: float = 0.05
+    drag_linear_nspm: float = 1.0  # N per (m/s) of airspeed
+    drag_quadratic_ns2pm2: float = 0.0  # N per (m/s)^2
 
     @property
     def thrust_max_n(self) -> float:

@@ -73,7 +73,10 @@ class FrameSnapshot:
     @classmethod
     def take(cls, fleet: Fleet) -> FrameSnapshot:
         s = fleet.state
-        lat, lon, alt = fleet.frame.to_geodetic(s.pos_ned_m)
+        # Position and velocity as the estimator reports them (noisy with SIM_EST_NOISE), so
+        # every message that carries them agrees; attitude and rates stay the true ones.
+        pos, vel = fleet.estimated_state()
+        lat, lon, alt = fleet.frame.to_geodetic(pos)
         homes = fleet.origins_ned + np.array([v.home_local for v in fleet.vehicles])
         hlat, hlon, halt = fleet.frame.to_geodetic(homes)
         return cls(
@@ -81,8 +84,8 @@ class FrameSnapshot:
             time_usec=int(fleet.time_s * 1e6),
             euler=quat_to_euler(s.quat_wxyz),
             rates=s.rate_frd_radps.copy(),
-            pos_local=s.pos_ned_m - fleet.origins_ned,
-            vel=s.vel_ned_mps.copy(),
+            pos_local=pos - fleet.origins_ned,
+            vel=vel.copy(),
             lat_e7=np.round(lat * 1e7).astype(np.int64),
             lon_e7=np.round(lon * 1e7).astype(np.int64),
             alt_amsl_mm=np.round(alt * 1000).astype(np.int64),
@@ -202,7 +205,7 @@ def autopilot_version(v: Vehicle) -> M.MAVLink_message:
 
 def mission_current(v: Vehicle) -> M.MAVLink_message:
     n = len(v.mission_items)
-    if n == 0:
+    if n == 0 or not v.mission.valid:  # PX4: a mission its feasibility check refused is no mission
         state = M.MISSION_STATE_NO_MISSION
     elif v.mission_finished:
         state = M.MISSION_STATE_COMPLETE

@@ -207,10 +207,16 @@ def fly_profiles(link: Link, label: str) -> dict[str, float]:
     link.pump(120.0, until=at_altitude, what="takeoff altitude")
     t_alt = next(s[0] for s in link.lpn[start:] if abs(z_ground - s[3] - TAKEOFF_ALT_M) <= ALT_TOL_M)
     figures = {"takeoff_s": t_alt - t_ack}
+    climb = [(round(s[0] - t_ack, 1), round(z_ground - s[3], 2)) for s in link.lpn[start:] if s[0] <= t_alt][::15]
+    print(f"{label}: takeoff altitude every 0.5 s from the ACK: {climb}", file=sys.stderr)
 
     link.pump(5.0)  # hover
     hover = [s for s in link.lpn if s[0] > link.t - 4.0]
-    jitter = {k: round(_std([s[i] for s in hover]), 4) for i, k in enumerate(("x", "y", "z", "vx", "vy", "vz"), 1)}
+    axes = ("x", "y", "z", "vx", "vy", "vz")
+    jitter = {k: round(_std([s[i] for s in hover]), 4) for i, k in enumerate(axes, 1)}
+    # Sample-to-sample change: with the std, it gives the noise's correlation time.
+    jitter.update({f"d{k}": round(_std([b[i] - a[i] for a, b in zip(hover, hover[1:], strict=False)]), 4)
+                   for i, k in enumerate(axes, 1)})
     print(f"{label}: hover jitter of LOCAL_POSITION_NED (std over 4 s): {json.dumps(jitter)}", file=sys.stderr)
 
     x0, y0 = link.lpn[-1][1], link.lpn[-1][2]

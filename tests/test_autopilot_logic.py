@@ -225,5 +225,7 @@ def test_attitude_target_in_offboard_tilts_and_accelerates():
     for _ in range(40):
         send()
         fleet.run(0.05)
-    assert v.vel_ned[0] > 2.0  # accelerating north
+    # Accelerating north: g tan(8 deg) = 1.4 m/s^2 against SIH's 1 N/(m/s) drag on 1 kg, which
+    # also caps it at 1.4 m/s (1.2 m/s after these 2 s).
+    assert v.vel_ned[0] > 1.0
     assert abs(v.alt_rel_m - alt0) < 1.0

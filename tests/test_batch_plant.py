@@ -137,7 +137,7 @@ def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> 
 
     n = 9
     plant = BatchPlant(n, physics_hz=physics_hz, frame_hz=50.0, backend=backend)
-    plant.gains.xy_vel_i[3] = plant.gains.z_vel_i[3] = 40.0  # drives the integrator into its +-4 clip
+    plant.gains.xy_vel_i[3] = plant.gains.z_vel_i[3] = 40.0  # drives the vertical integrator into its +-g clamp
     if tweak_kernel:
         from autopilot_sim.batch_kernel import C_SETTLE
 
@@ -155,6 +155,13 @@ def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> 
         plant.set_targets(pos[ids], vel[ids], acc[ids], yaw[ids])
         sp = plant.setpoints
         sp.yawrate_radps[:] = np.where(ids == 6, 0.8, np.nan)
+        # Both controller paths: OFFBOARD's unsmoothed setpoint (even ids) and an auto mode's
+        # smoothed one (odd), with the auto limits, a takeoff's climb acceleration and climb ramp.
+        sp.smooth[:] = ids % 2 == 1
+        sp.acc_xy_mps2[:] = np.where(ids % 4 == 1, 3.0, np.inf)
+        sp.jerk_mps3[:] = np.where(ids % 4 == 1, 4.0, np.inf)
+        sp.acc_up_mps2[:] = np.where(ids == 3, 0.5, np.inf)
+        sp.climb_limit_mps[:] = np.where((ids == 8) & (f < 60), -2.0 + 0.06 * f, np.inf)
         sp.motors[:] = np.where((ids == 4) & (40 <= f < 50), MOTORS_IDLE, MOTORS_FLYING)
         sp.motors[(ids == 6) & (20 <= f < 25)] = MOTORS_OFF
         in_attitude = (ids == 7) & (60 <= f < 75)

@@ -68,11 +68,13 @@ def test_head_on_moving_obstacle_is_a_crash_and_open_sky_a_success(tmp_path: Pat
     assert code == 0 and rep is not None
     assert rep["methods"]["none"]["ccr"] == 1.0 and rep["methods"]["none"]["min_separation_m"] < 0.0
     free = tmp_path / "free.json"
-    free.write_text(json.dumps(_one_scene([])))
+    free.write_text(json.dumps(_one_scene([], time_limit=16.0)))
     code, rep, _ = _run(capsys, "--scenario-file", str(free), "--methods", "none", "--workers", "1", "--json")
     assert code == 0 and rep is not None
     m = rep["methods"]["none"]
-    assert m["csr"] == 1.0 and m["ccr"] == 0.0 and 8.0 < m["mean_time_s"] < 12.0  # 40 m at <= 5 m/s
+    # 40 m at <= 5 m/s; the plant is PX4 SIH's airframe, whose 1 N/(m/s) of drag the velocity loop
+    # only overcomes through its slow integrator (MPC_XY_VEL_I_ACC 0.4), as PX4's: ~4 m/s flown.
+    assert m["csr"] == 1.0 and m["ccr"] == 0.0 and 8.0 < m["mean_time_s"] < 14.0
 
 
 def test_bad_input_is_refused_with_a_message(tmp_path: Path, capsys) -> None:
