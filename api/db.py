@@ -124,6 +124,20 @@ class AuditEntry(Base):
     outcome: Mapped[str] = mapped_column(Text, default="")
 
 
+class ParamOriginal(Base):
+    """A vehicle parameter as it was before a mission changed it, until it is put back: kept here so
+    a service that dies mid-mission still restores the owner's value, not the mission's."""
+
+    __tablename__ = "param_originals"
+
+    sysid: Mapped[int] = mapped_column(Integer, primary_key=True)
+    component: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(16), primary_key=True)
+    value: Mapped[float] = mapped_column(Float)
+    param_type: Mapped[int] = mapped_column(Integer)
+    saved_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
 def make_engine(url: str = DEFAULT_DB_URL) -> Engine:
     """Engine with the schema created; SQLite gets WAL (readers never block the mission writer)."""
     sqlite = url.startswith("sqlite")

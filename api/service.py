@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import datetime as dt
 import logging
 import math
 import multiprocessing
@@ -32,15 +31,27 @@ from gcs.obstacle_map import load_geojson
 from mission import geo
 from mission.errors import MissionError, MissionValidationError
 from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
-from mission.executor import MissionExecutor, SampleRecord
+from mission.executor import MissionExecutor
 from mission.plan import MissionPlan
 from mission.planner import FleetView, MissionLimits, plan_mission
+from mission.preflight import restore_vehicles
 from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
 from .auth import Principal, authenticate, hash_token
-from .db import Artifact, AuditEntry, Mission, MissionResult, Sample, make_engine, session_factory, utcnow
+from .db import (
+    Artifact,
+    AuditEntry,
+    Mission,
+    MissionResult,
+    ParamOriginal,
+    Sample,
+    make_engine,
+    session_factory,
+    utcnow,
+)
 from .fleet_commands import fleet_command
 from .metrics import Metrics
+from .records import DbJournal, DbRecorder, json_safe, mission_json, warm_up
 
 log = logging.getLogger("api")
 ACTIVE = ("queued", "planning", "flying", "evaluating")
@@ -69,24 +80,6 @@ class ServiceSettings:
     geofence: dict | None = None  # GeoJSON Polygon (lon/lat): every mission stays inside it
 
 
-class DbRecorder:
-    """Collects a mission's samples and progress; the service flushes them to the database."""
-
-    def __init__(self, mission_id: int):
-        self.mission_id = mission_id
-        self.pending: list[SampleRecord] = []
-        self.fraction = 0.0
-        self.vehicle_progress: dict[str, int] = {}
-        self.first_sample_at: float | None = None
-
-    def sample(self, record: SampleRecord) -> None:
-        self.pending.append(record)
-
-    def progress(self, fraction: float, vehicle_progress: dict[str, int]) -> None:
-        self.fraction = float(min(max(fraction, 0.0), 1.0))
-        self.vehicle_progress = dict(vehicle_progress)
-
-
 @dataclass
 class RunningMission:
     mission_id: int
@@ -112,20 +105,26 @@ class Service:
         self._flusher: asyncio.Task | None = None
         self.alerts: deque[dict] = deque(maxlen=1000)  # watchdog alarms, newest last; `seq` orders them
         self._alert_seq = 0
-        self._restores: set[asyncio.Task] = set()
+        self._restores: dict[int, asyncio.Task] = {}  # sysid -> putting its fence and parameters back
 
     # -- lifecycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
         self.recover()
+        self.gcs.params.store = DbJournal(self.sessions)
+        with self.sessions() as s:
+            self.gcs.params.load_journal((r.sysid, r.component, r.name, r.value, r.param_type)
+                                         for r in s.scalars(select(ParamOriginal)).all())
         for k, url in enumerate(self.settings.gcs_urls):
             await self.gcs.connect(url, name=f"link{k}")
+        for sysid in self.gcs.params.journaled_vehicles():  # a previous process left them changed
+            self._restores[sysid] = asyncio.create_task(self._restore_vehicle(None, sysid, None))
         self._flusher = asyncio.create_task(self._flush_loop())
         # Start the evaluation worker now: spawning it imports numpy, scipy and matplotlib (seconds of
         # CPU), better before the first mission than in the middle of the traffic.
-        await self._off_loop(_warm_up)
+        await self._off_loop(warm_up)
 
     async def stop(self) -> None:
-        for task in list(self._restores):
+        for task in list(self._restores.values()):
             task.cancel()
         for run in list(self.running.values()):
             if run.task:
@@ -195,7 +194,7 @@ class Service:
         if v is None:
             known = ", ".join(str(s) for s in sorted(x.sysid for x in self.gcs.vehicles())) or "none"
             raise ServiceError(404, f"unknown vehicle {sysid} (known: {known})")
-        snap = _json_safe(v.snapshot())
+        snap = json_safe(v.snapshot())
         snap["last_heard_age_s"] = round(self.gcs.now() - v.last_heard_s, 3)
         snap["mission_id"] = self.busy().get(sysid)
         snap["messages"] = [{"time_s": round(t, 3), "severity": int(sev), "text": str(text)}
@@ -224,7 +223,7 @@ class Service:
     def audit(self, who: Principal | str, action: str, target: str, detail: dict, outcome: str) -> None:
         with self.sessions() as s:
             s.add(AuditEntry(officer=who if isinstance(who, str) else who.name, action=action, target=target,
-                             detail=_json_safe(detail), outcome=outcome))
+                             detail=json_safe(detail), outcome=outcome))
             s.commit()
 
     # -- missions ----------------------------------------------------------------------------------
@@ -259,6 +258,10 @@ class Service:
 
     def _launch(self, mission_id: int, plan: MissionPlan, spec, resume_from: dict | None,
                 submitted_at: float) -> None:
+        for sysid in plan.sysids:  # a vehicle taken by this mission: its last mission's restore stops here
+            pending = self._restores.pop(sysid, None)
+            if pending is not None:
+                pending.cancel()
         recorder = DbRecorder(mission_id)
         loop = asyncio.get_running_loop()
 
@@ -308,18 +311,24 @@ class Service:
             self._set_status(mid, "failed", message=f"internal error: {exc!r}", finished=True)
         finally:
             self.running.pop(mid, None)
-            task = asyncio.create_task(self._restore_after(run))
-            self._restores.add(task)
-            task.add_done_callback(self._restores.discard)
+            for sysid in run.sysids:
+                task = asyncio.create_task(self._restore_vehicle(mid, sysid, run.executor))
+                self._restores[sysid] = task
+                task.add_done_callback(lambda t, s=sysid: self._restores.pop(s, None)
+                                       if self._restores.get(s) is t else None)
 
-    async def _restore_after(self, run: RunningMission) -> None:
-        """Once the mission's vehicles are down: their fences cleared, their parameters put back."""
+    async def _restore_vehicle(self, mission_id: int | None, sysid: int, executor: MissionExecutor | None) -> None:
+        """Once the vehicle is down: its fence and parameters as they were before the mission
+        (cancelled if another mission takes the vehicle first: that mission's own restore does it)."""
         try:
-            problems = await run.executor.restore(RESTORE_WAIT_S, busy=lambda s: s in self.busy())
+            if executor is not None:
+                problems = await executor.restore([sysid], RESTORE_WAIT_S)
+            else:
+                problems = await restore_vehicles(self.gcs, [sysid], RESTORE_WAIT_S)
         except GcsError as exc:
-            problems = {0: str(exc)}
-        for sysid, why in problems.items():
-            self.alert(run.mission_id, sysid, "restore", f"vehicle {sysid}: {why}")
+            problems = {sysid: str(exc)}
+        for s, why in problems.items():
+            self.alert(mission_id, s, "restore", f"vehicle {s}: {why}")
 
     def alert(self, mission_id: int | None, sysid: int, kind: str, message: str) -> None:
         """An alarm the officer must see: logged, kept for the WebSocket."""
@@ -371,7 +380,7 @@ class Service:
 
     def _store_result(self, mission_id: int, ev: Evaluation) -> None:
         with self.sessions() as s:
-            s.merge(MissionResult(mission_id=mission_id, result=_json_safe(ev.result)))
+            s.merge(MissionResult(mission_id=mission_id, result=json_safe(ev.result)))
             for name, (media_type, data) in ev.artifacts.items():
                 s.merge(Artifact(mission_id=mission_id, name=name, media_type=media_type, data=data))
             s.commit()
@@ -469,7 +478,7 @@ class Service:
     def mission_dict(self, mission_id: int) -> dict:
         with self.sessions() as s:
             m = _mission_or_404(s, mission_id)
-            return _mission_json(m, m.sample_count or 0)
+            return mission_json(m, m.sample_count or 0)
 
     def list_missions(self, status: str | None, kind: str | None, limit: int, offset: int) -> list[dict]:
         with self.sessions() as s:
@@ -478,7 +487,7 @@ class Service:
                 q = q.where(Mission.status == status)
             if kind:
                 q = q.where(Mission.kind == kind)
-            return [_mission_json(m, m.sample_count or 0, brief=True) for m in s.scalars(q).all()]
+            return [mission_json(m, m.sample_count or 0, brief=True) for m in s.scalars(q).all()]
 
     def result(self, mission_id: int) -> dict:
         m = self.mission_dict(mission_id)
@@ -546,43 +555,3 @@ def _mission_or_404(s: Session, mission_id: int) -> Mission:
     if m is None:
         raise ServiceError(404, f"no mission {mission_id}")
     return m
-
-
-GEOMETRY_FIELDS = ("area", "route", "sites")
-
-
-def _mission_json(m: Mission, sample_count: int | None, brief: bool = False) -> dict:
-    """brief (listings): the spec without its geometry, which can be hundreds of points."""
-    def iso(t: dt.datetime | None) -> str | None:
-        return None if t is None else t.isoformat()
-
-    out = {"id": m.id, "type": m.kind, "owner": m.owner, "status": m.status, "progress": round(m.progress, 4),
-           "message": m.message, "vehicles": [leg["sysid"] for leg in (m.plan or {}).get("legs", [])],
-           "spec": {k: v for k, v in m.spec.items() if k not in GEOMETRY_FIELDS} if brief else m.spec,
-           "vehicle_progress": m.vehicle_progress, "created_at": iso(m.created_at),
-           "started_at": iso(m.started_at), "finished_at": iso(m.finished_at),
-           "first_setpoint_ms": m.first_setpoint_ms}
-    if sample_count is not None:
-        out["samples"] = sample_count
-    return out
-
-
-def _warm_up() -> bool:
-    import mission.evaluate  # noqa: F401 - the import is the point
-
-    return True
-
-
-def _json_safe(x):
-    """NaN/inf become None (JSON has no NaN); numpy scalars become Python numbers."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x

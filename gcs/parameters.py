@@ -15,12 +15,12 @@ import asyncio
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from .errors import ParamError
-from .px4 import decode_param, encode_param
+from .px4 import INT_TYPES, decode_param, encode_param
 
 if TYPE_CHECKING:
     from .ground_control import GroundControl
@@ -43,12 +43,29 @@ class ParamList:
     count: int = 0
 
 
+class JournalStore(Protocol):
+    """Where journaled originals outlive the process (the service keeps them in its database)."""
+
+    def saved(self, sysid: int, component: int, name: str, value: float | int, param_type: int) -> None: ...
+    def restored(self, sysid: int, component: int, name: str) -> None: ...
+
+
 class Parameters:
     def __init__(self, gcs: GroundControl):
         self.gcs = gcs
         self._lists: dict[tuple[int, int], ParamList] = {}
         self._list_tasks: dict[tuple[int, int], asyncio.Task] = {}
         self._journal: dict[tuple[int, int], dict[str, tuple[float | int, int]]] = {}
+        self.store: JournalStore | None = None
+
+    def load_journal(self, entries) -> None:
+        """(sysid, component, name, value, param_type) rows a previous process journaled and never put back."""
+        for sysid, component, name, value, param_type in entries:
+            value = int(value) if param_type in INT_TYPES else float(value)
+            self._journal.setdefault((int(sysid), int(component)), {})[name] = (value, int(param_type))
+
+    def journaled_vehicles(self) -> list[int]:
+        return sorted({s for (s, _c), names in self._journal.items() if names})
 
     # -- reading -----------------------------------------------------------------------------------
     async def read(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float = 1.0,
@@ -141,6 +158,8 @@ class Parameters:
         journal = self._journal.setdefault((sysid, component), {})
         if remember and name not in journal:
             journal[name] = (await self.get(sysid, name, component, timeout_s, retries), param_type)
+            if self.store is not None:
+                self.store.saved(sysid, component, name, *journal[name])
         wire = encode_param(value, param_type)
         for _ in range(retries + 1):
             fut = self.gcs.expect(sysid, "PARAM_VALUE", lambda p: _name(p.param_id) == name, component=component)
@@ -167,6 +186,8 @@ class Parameters:
             try:
                 await self.set(sysid, name, value, component, param_type=param_type)
                 del journal[name]
+                if self.store is not None:
+                    self.store.restored(sysid, component, name)
             except ParamError as exc:
                 failed[name] = str(exc)
                 log.warning("could not restore %s on vehicle %d: %s", name, sysid, exc)

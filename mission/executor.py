@@ -177,6 +177,7 @@ class MissionExecutor:
             await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
             self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
             self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
+            await self._accepted_by_autopilot(leg.sysid, len(items))
             v = self.gcs.vehicle(leg.sysid)
             if not v.armed:
                 await self.gcs.arm(leg.sysid)
@@ -193,13 +194,31 @@ class MissionExecutor:
         boot_ms = self.gcs.vehicle(sysid).local_time_boot_ms
         return boot_ms / 1000.0 if boot_ms > 0 else self.mission_time_s()
 
+    async def _accepted_by_autopilot(self, sysid: int, count: int, timeout_s: float = 10.0) -> None:
+        """PX4 acknowledges an upload before its feasibility check; the verdict is MISSION_CURRENT's
+        mission_state (NO_MISSION: refused). Wait for it, and say why if it was refused."""
+        since = self.gcs.now()
+        deadline = since + timeout_s
+        while self.gcs.now() < deadline:
+            v = self.gcs.vehicle(sysid)
+            if v.mission_total == count and v.mission_state != M.MISSION_STATE_NO_MISSION:  # 0: not reported
+                return
+            await asyncio.sleep(0.1)
+        v = self.gcs.vehicle(sysid)
+        said = [str(text).strip() for t, _sev, text in v.statustext if t >= since]
+        why = next((t for t in reversed(said) if "rejected" in t.lower() or "violation" in t.lower()), None)
+        raise MissionError(f"vehicle {sysid}: the autopilot did not accept the uploaded mission"
+                           + (f": {why}" if why else f" (mission state {v.mission_state}, {v.mission_total} items)"))
+
     def _fence_report(self, sysid: int) -> str | None:
         """What the autopilot said about the geofence since the run started: a breach ("Geofence:
         approaching or outside geofence", "... maximum altitude above Home") or a fence it dropped as
         invalid ("Geofence invalid, doesn't contain Home position"): either way the mission's fence
         no longer protects the vehicle."""
         for t, _sev, text in self.gcs.vehicle(sysid).statustext:
-            if t >= self._t0 and str(text).lower().startswith("geofence"):
+            said = str(text).lower()
+            # "Geofence violation for waypoint N" is the feasibility check on a mission, not a breach
+            if t >= self._t0 and said.startswith("geofence") and not said.startswith("geofence violation"):
                 return str(text).strip()
         return None
 
@@ -369,9 +388,9 @@ class MissionExecutor:
             if self._unsubscribe:
                 self._unsubscribe()
 
-    async def restore(self, timeout_s: float, busy=lambda s: False) -> dict[int, str]:
+    async def restore(self, sysids: list[int], timeout_s: float) -> dict[int, str]:
         """After the vehicles have landed: clear their fences, put back the parameters the mission set."""
-        return await self.setup.restore(self.plan.sysids, timeout_s, busy)
+        return await self.setup.restore(sysids, timeout_s)
 
     async def abort(self) -> None:
         """Bring the cluster home on its altitude layers (the caller cancels run())."""

@@ -16,7 +16,6 @@ fence, so the autopilot's configuration is left as its owner set it.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 
 import numpy as np
@@ -48,6 +47,7 @@ class VehicleSetup:
         self.gcs, self.plan, self.frame = gcs, plan, frame
         self.return_floor_m = return_floor_m  # an unplanned cluster RTL climbs at least this high
         self.fence_ne: np.ndarray | None = None
+        self.owner_fences: dict[int, list] = {}  # the fence each vehicle had before ours, put back after
 
     def ceiling_m(self) -> float:
         """Above the highest transit layer and above every layer an unplanned cluster RTL may climb to
@@ -82,7 +82,15 @@ class VehicleSetup:
 
         async def one(leg: VehicleLeg) -> None:
             s = leg.sysid
+            if s not in self.owner_fences:
+                self.owner_fences[s] = await self.gcs.download_mission(s, M.MAV_MISSION_TYPE_FENCE)
+            if not self.gcs.vehicle(s).in_air:
+                # PX4 re-checks the stored mission against every new fence: a last mission outside this
+                # mission's fence would be reported as a violation. On the ground it is of no use.
+                await self.gcs.clear_mission(s)
             await self.gcs.upload_fence(s, vertices, max_distance_m=self.extent_m(s))
+            log.info("vehicle %d: mission fence of %d vertices uploaded (the vehicle had %d fence items)", s,
+                     len(vertices), len(self.owner_fences[s]))
             await self._set_if_listed(s, "GF_MAX_VER_DIST", float(ceiling))
             await self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m))
             await self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m))
@@ -111,33 +119,43 @@ class VehicleSetup:
         for name, value in wanted:
             await self._set_if_listed(sysid, name, value, component=PAYLOAD)
 
-    async def restore(self, sysids: list[int], timeout_s: float, busy=lambda s: False) -> dict[int, str]:
-        """Once each vehicle is on the ground and disarmed (or the wait runs out): clear its fence and
-        put back every parameter the mission changed. Returns sysid -> what could not be restored."""
-        problems: dict[int, str] = {}
+    async def restore(self, sysids: list[int], timeout_s: float) -> dict[int, str]:
+        return await restore_vehicles(self.gcs, sysids, timeout_s, self.owner_fences)
 
-        async def one(s: int) -> None:
-            deadline = self.gcs.now() + timeout_s
-            while self.gcs.now() < deadline:
-                v = self.gcs.state.vehicle(s)
-                if v is None or (not v.armed and not v.in_air):
-                    break
-                await asyncio.sleep(0.5)
+
+async def restore_vehicles(gcs: GroundControl, sysids: list[int], timeout_s: float,
+                           owner_fences: dict[int, list] | None = None) -> dict[int, str]:
+    """Once each vehicle is on the ground and disarmed (or the wait runs out): put its own fence back
+    (owner_fences; none known: clear the mission's) and every parameter journaled for it. Returns
+    sysid -> what could not be restored."""
+    problems: dict[int, str] = {}
+
+    async def one(s: int) -> None:
+        deadline = gcs.now() + timeout_s
+        while gcs.now() < deadline:
+            v = gcs.state.vehicle(s)
+            if v is not None and not v.armed and not v.in_air:
+                break
+            await asyncio.sleep(0.5)
+        else:
+            problems[s] = f"still flying or silent after {timeout_s:.0f} s: fence and parameters left in place"
+            return
+        failed = {}
+        try:
+            own = (owner_fences or {}).get(s)
+            if own:
+                await gcs.upload_mission(s, own, M.MAV_MISSION_TYPE_FENCE)
             else:
-                problems[s] = f"still flying after {timeout_s:.0f} s: fence and parameters left in place"
-                return
-            if busy(s):
-                return  # another mission took it over; that mission's restore puts things back
-            failed = {}
-            with contextlib.suppress(GcsError):
-                await self.gcs.clear_mission(s, M.MAV_MISSION_TYPE_FENCE)
-            for component in (1, PAYLOAD):
-                failed.update(await self.gcs.restore_params(s, component))
-            if failed:
-                problems[s] = "; ".join(failed.values())
+                await gcs.clear_mission(s, M.MAV_MISSION_TYPE_FENCE)
+            log.info("vehicle %d: its own fence put back (%d items)", s, len(own or []))
+        except GcsError as exc:
+            failed["fence"] = f"fence not put back: {exc}"
+        for component in (1, PAYLOAD):
+            failed.update(await gcs.restore_params(s, component))
+        if failed:
+            problems[s] = "; ".join(failed.values())
 
-        await asyncio.gather(*(one(s) for s in sysids))
-        for s, why in problems.items():
-            log.warning("vehicle %d: %s", s, why)
-        return problems
-
+    await asyncio.gather(*(one(s) for s in sysids))
+    for s, why in problems.items():
+        log.warning("vehicle %d: %s", s, why)
+    return problems
