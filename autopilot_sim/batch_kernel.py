@@ -228,6 +228,8 @@ def advance_plant(outer_at, dt_s,
             acc_ff0 = acc_smooth[i, 0] + lag_over_dt * da0 + acc_sp[i, 0]
             acc_ff1 = acc_smooth[i, 1] + lag_over_dt * da1 + acc_sp[i, 1]
             acc_ff2 = acc_smooth[i, 2] + lag_over_dt * da2 + acc_sp[i, 2]
+            if sp_climb_limit[i] < np.inf:  # the takeoff ramp, as controller.py
+                acc_ff2 = 0.0
 
             # -- velocity PI (the climb limit of the takeoff ramp on the setpoint)
             ve0 = vel_smooth[i, 0] - vel[i, 0]

@@ -199,7 +199,7 @@ class Fleet:
         Then the takeoff handling of mc_pos_control (Takeoff.cpp, MulticopterPositionControl.cpp:
         485-527): motors stay at idle for COM_SPOOLUP_TIME after arming and until the mode wants
         to climb; then the velocity loop's climb limit ramps from -g/MPC_Z_VEL_P_ACC to
-        MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T.
+        MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T, without vertical feed-forward.
         """
         i, p, sp = v.index, v.params, self.setpoints
         mode = v.mode
@@ -241,6 +241,12 @@ class Fleet:
         self.takeoff_state[i] = state
         if state < TKO_RAMPUP and want:
             sp.motors[i] = MOTORS_IDLE
+            if sp.smooth[i]:
+                # Until the ramp starts PX4 re-activates the flight task every cycle
+                # (FlightModeManager.cpp:356-360), which on the ground resets its trajectory to
+                # rest but 0.7 m/s downwards (FlightTaskAuto.cpp:83-87): the climb starts from there.
+                self.controller.vel_smooth[i] = (0.0, 0.0, 0.7)
+                self.controller.acc_smooth[i] = 0.0
         if state == TKO_RAMPUP:
             vz_init = -GRAVITY_MPS2 / max(p["MPC_Z_VEL_P_ACC"], 0.01)
             sp.climb_limit_mps[i] = vz_init + self._tko_progress[i] * (p["MPC_Z_VEL_MAX_UP"] - vz_init)

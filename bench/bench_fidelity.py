@@ -11,7 +11,7 @@ Profiles and figures (z_ground = LOCAL_POSITION_NED.z when the takeoff is comman
   takeoff  MIS_TAKEOFF_ALT=10, arm, MAV_CMD_NAV_TAKEOFF (altitude NaN = MIS_TAKEOFF_ALT).
            takeoff_s: from the takeoff COMMAND_ACK to the first LOCAL_POSITION_NED sample with
            |(z_ground - z) - 10| <= 0.5 m.
-  step     after 5 s of hover, SET_POSITION_TARGET_LOCAL_NED (position only) streamed at 20 Hz of
+  step     after 10 s of hover, SET_POSITION_TARGET_LOCAL_NED (position only) streamed at 20 Hz of
            vehicle time at the hover point (z = z_ground - 10), OFFBOARD after 1 s of stream, 3 s
            later the setpoint jumps 20 m north; 15 s recorded from that jump (t_step):
            rise_s      time from 10 % (2 m) to 90 % (18 m) of the step, linearly interpolated;
@@ -26,7 +26,9 @@ Profiles and figures (z_ground = LOCAL_POSITION_NED.z when the takeoff is comman
 The last line printed is one JSON object: {"emulator": {...}, "px4": {...} | null,
 "ratio": {figure: emulator/px4} | null, "within_goal": bool | null}. within_goal: takeoff_s,
 rise_s, overshoot_m and peak_speed_mps within 15 % of PX4's and peak_tilt_deg within 3 deg.
-The hover jitter of LOCAL_POSITION_NED (std over 4 s) goes to stderr, to calibrate the noise.
+`--px4-runs N` flies PX4 N times and reports each figure's median (PX4's overshoot varies by
++-40 % from run to run). The hover jitter of LOCAL_POSITION_NED (std and sample-to-sample std
+over the last 5 s of hover) and the climb profile go to stderr, to calibrate the emulator.
 
 Wrap runs that start PX4 in `flock /tmp/px4.lock ...`: its ports are fixed.
 
@@ -39,6 +41,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -60,6 +63,7 @@ ALT_TOL_M = 0.5
 STEP_M = 20.0
 SETPOINT_PERIOD_S = 0.05  # 20 Hz
 STEP_WINDOW_S = 15.0
+HOVER_S = 10.0
 HOME = (30.2741, 120.1551, 10.0)
 # PX4 custom modes: main mode in bits 16-23, AUTO sub mode in 24-31.
 PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_RTL = 4, 6, 5
@@ -72,6 +76,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1, help="emulator noise seed")
     p.add_argument("--no-noise", action="store_true", help="emulator without its estimator noise")
     p.add_argument("--skip-px4", action="store_true", help="emulator only, even with PX4_SITL_BIN set")
+    p.add_argument("--px4-runs", type=int, default=1, help="PX4 flights; each figure is their median")
 
 
 class Link:
@@ -210,14 +215,15 @@ def fly_profiles(link: Link, label: str) -> dict[str, float]:
     climb = [(round(s[0] - t_ack, 1), round(z_ground - s[3], 2)) for s in link.lpn[start:] if s[0] <= t_alt][::15]
     print(f"{label}: takeoff altitude every 0.5 s from the ACK: {climb}", file=sys.stderr)
 
-    link.pump(5.0)  # hover
-    hover = [s for s in link.lpn if s[0] > link.t - 4.0]
+    link.pump(HOVER_S)  # hover; the jitter is taken over its last half, once the climb has settled
+    hover = [s for s in link.lpn if s[0] > link.t - HOVER_S / 2]
     axes = ("x", "y", "z", "vx", "vy", "vz")
     jitter = {k: round(_std([s[i] for s in hover]), 4) for i, k in enumerate(axes, 1)}
     # Sample-to-sample change: with the std, it gives the noise's correlation time.
     jitter.update({f"d{k}": round(_std([b[i] - a[i] for a, b in zip(hover, hover[1:], strict=False)]), 4)
                    for i, k in enumerate(axes, 1)})
-    print(f"{label}: hover jitter of LOCAL_POSITION_NED (std over 4 s): {json.dumps(jitter)}", file=sys.stderr)
+    print(f"{label}: hover jitter of LOCAL_POSITION_NED (last {HOVER_S / 2:g} s): {json.dumps(jitter)}",
+          file=sys.stderr)
 
     x0, y0 = link.lpn[-1][1], link.lpn[-1][2]
     z_sp = z_ground - TAKEOFF_ALT_M
@@ -298,7 +304,13 @@ def compare(emu: dict[str, float], px4: dict[str, float]) -> tuple[dict[str, flo
 def run(args: argparse.Namespace) -> int:
     emu = run_emulator(args.speedup, not args.no_noise, args.seed)
     binary = os.environ.get("PX4_SITL_BIN")
-    px4 = None if (args.skip_px4 or not binary) else run_px4(Path(binary))
+    px4 = None
+    if binary and not args.skip_px4:
+        runs = []
+        for _ in range(max(1, args.px4_runs)):
+            runs.append(run_px4(Path(binary)))
+            print(f"px4 run {len(runs)}: {json.dumps(runs[-1])}", file=sys.stderr)
+        px4 = {k: round(statistics.median(r[k] for r in runs), 3) for k in FIGURES}
     ratio, ok = compare(emu, px4) if px4 else (None, None)
     result = {"emulator": emu, "px4": px4, "ratio": ratio, "within_goal": ok}
     if not args.json:

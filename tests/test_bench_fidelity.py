@@ -37,7 +37,7 @@ def test_emulator_half_prints_finite_physical_figures():
     assert 5.0 < emu["peak_tilt_deg"] <= 45.0 + 2.0  # MPC_TILTMAX_AIR plus the attitude loop's lag
     assert emu["rtl_s"] > 10.0
     assert 20.0 < emu["position_rate_hz"] < 40.0  # PX4's onboard link streams it at 30 Hz
-    assert "hover jitter" in out.stderr
+    assert "hover jitter" in out.stderr and "climb" not in out.stdout
 
 
 def test_within_goal_is_15_percent_on_four_figures_and_3_degrees_of_tilt():
