@@ -38,7 +38,7 @@ def arming_failure(v: Vehicle) -> tuple[list[str], str] | None:
     if breach is not None:
         said.extend(breach.messages())
         health_failed = True
-    if v.mode == FlightMode.MISSION and not v.mission.valid:
+    if v.mode == FlightMode.MISSION and not (v.mission_items and v.mission.valid):
         health_failed = True  # "No valid mission available": an event only
     if v.mode == FlightMode.OFFBOARD and not v._offboard_fresh():
         return said, "Arming denied: no offboard signal"

@@ -310,8 +310,11 @@ class Vehicle:
             self.rally_items = items
             return
         self.mission.load(items, self._mission_feasible(items))
-        if self.mode == FlightMode.MISSION and not items:
-            self._enter(FlightMode.LOITER)
+        if self.mode == FlightMode.MISSION and not items and self.in_air:
+            # PX4 stays in Mission mode and its navigator loiters (mission_base.cpp); on the ground
+            # the mode stays too, and arming in it is then refused.
+            self.hold_here()
+            self._say(SEV_CRITICAL, "No valid mission available, loitering")
 
     def _mission_feasible(self, items: list[mi.MissionItem]) -> bool:
         lat, lon, _ = self.fleet.frame.to_geodetic(self.origin_ned + self.home_local)

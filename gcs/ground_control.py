@@ -316,7 +316,11 @@ class GroundControl:
     async def arm_and_takeoff(self, sysid: int, alt_m: float | None = None):
         """Arm and take off back to back, since PX4 disarms an armed vehicle that does not take off
         within COM_DISARM_PRFLT (a group arm followed by a group takeoff can lose a vehicle that way
-        when another vehicle's link is slow)."""
+        when another vehicle's link is slow). From HOLD: PX4 refuses to arm in Mission mode without a
+        valid mission, and would start the stored mission with one."""
+        v = self.state.vehicle(sysid)
+        if v is not None and not v.armed and v.mode != "HOLD":
+            await self.set_mode(sysid, "HOLD")
         await self.arm(sysid)
         return await self.takeoff(sysid, alt_m)
 

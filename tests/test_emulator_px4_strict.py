@@ -43,7 +43,7 @@ def _texts(v):
 def _airborne(alt=10.0, **params):
     fleet, v = _fleet(**params)
     assert v.arm().ok and v.takeoff(v.home_alt_amsl_m + alt).ok
-    fleet.run(12)
+    fleet.run(20)  # PX4 SIH climbs a 10 m takeoff in about 12 s (spool-up, ramp, 1.5 m/s below 10 m)
     return fleet, v
 
 
@@ -162,6 +162,20 @@ def test_arming_refused_in_return_and_land(mode):
     assert out.result == m.MAV_RESULT_TEMPORARILY_REJECTED and out.reason == RESOLVE
     assert RESOLVE == "Arming denied: Resolve system health failures first"
     assert not v.armed
+
+
+def test_a_cleared_mission_keeps_mission_mode_and_arming_in_it_is_refused():
+    # Seen on PX4 SIH: a vehicle that landed at the end of its mission stays in AUTO.MISSION; once
+    # the mission is cleared, arming there is refused until the mode changes.
+    fleet, v = _fleet()
+    v.set_mission([_item(fleet, 0, mi.NAV_TAKEOFF, alt=5.0), _item(fleet, 1, mi.NAV_WAYPOINT, 10.0, 0.0, 5.0)],
+                  m.MAV_MISSION_TYPE_MISSION)
+    assert v.set_mode(FlightMode.MISSION).ok
+    v.set_mission([], m.MAV_MISSION_TYPE_MISSION)
+    assert v.mode == FlightMode.MISSION
+    out = v.arm()
+    assert out.result == m.MAV_RESULT_TEMPORARILY_REJECTED and out.reason == RESOLVE
+    assert v.set_mode(FlightMode.LOITER).ok and v.arm().ok
 
 
 # -- 4. takeoff altitude --------------------------------------------------------------------------
