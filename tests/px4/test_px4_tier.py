@@ -177,7 +177,9 @@ def test_abort_and_a_resume_after_the_service_died(stack):
     body = {"type": "dust_monitoring", "vehicles": 2, "area": stack.polygon(-80, -10, 0, 40), "altitude_m": 12,
             "speed_mps": 5, "spacing_m": 20}
     mid = c.post("/missions", json=body).json()["id"]
-    stack.wait_mission(c, mid, ("flying",), 120)
+    m = stack.wait_mission(c, mid, ("flying",), 120)
+    wait_until(lambda: all((c.get(f"/vehicles/{s}").json()["relative_alt_m"] or 0) > 5.0 for s in m["vehicles"]),
+               90, 0.5, "the mission's vehicles airborne")
     r = c.post(f"/missions/{mid}/abort")
     assert r.status_code == 200 and r.json()["status"] == "aborted", r.text
     stack.wait_idle(c, 240)
