@@ -2,11 +2,21 @@
 
 PX4 SITL never reports the true state: EKF2 fuses SIH's noisy GPS (0.2 m horizontal, 0.5 m
 vertical, 8 Hz), baro (~0.08 m, 20 Hz) and IMU, and LOCAL_POSITION_NED / GLOBAL_POSITION_INT carry
-its estimate. What EKF2 makes of that noise is not documented, so the levels here were measured:
-the jitter of PX4 SIH's LOCAL_POSITION_NED while it hovers (`uavcluster bench fidelity` prints it
-on stderr), matched by a first-order Gauss-Markov process per axis, whose standard deviation is
-the hover jitter's and whose correlation time reproduces its sample-to-sample change.
-Deterministic: the fleet gives it its own generator seeded from FleetConfig.seed.
+its estimate. What EKF2 makes of that noise is not documented, so the levels here are measured:
+LOCAL_POSITION_NED of PX4 SIH hovering (default parameters, three flights of
+`uavcluster bench fidelity --px4-runs 3`, std over the last 5 s of a 10 s hover and std of the
+30 Hz sample-to-sample change), N / E / D:
+
+    position std 0.063 / 0.122 / 0.043 m,    change 0.0024 / 0.0047 / 0.0031 m
+    velocity std 0.049 / 0.098 / 0.047 m/s,  change 0.0060 / 0.0197 / 0.0159 m/s
+
+The position is smooth (its change is what its velocity error explains), so the model is a
+velocity error u, first-order Gauss-Markov (std VEL_SIGMA, correlation time VEL_TAU), and a
+position error that integrates u and decays with POS_TAU (EKF2 pulling it back to GPS):
+dp/dt = u - p/POS_TAU. The constants are the best fit of those eight figures (windowed the
+same way); east is twice as noisy as north in PX4 too (SIH's GPS velocity noise is larger east).
+Wander over longer than 5 s was not measured. Deterministic: the fleet gives it its own
+generator seeded from FleetConfig.seed.
 
 Only the reports are noisy: the onboard controller and the vehicle logic use the true state
 (PX4's controller uses the estimate, so a real hover also wanders a little; here the truth holds
@@ -17,11 +27,11 @@ from __future__ import annotations
 
 import numpy as np
 
-# Hover jitter of PX4 SIH LOCAL_POSITION_NED (std of 4 s at 30 Hz, default parameters), N, E, D.
-POS_SIGMA_M = np.array([0.02, 0.02, 0.04])
-VEL_SIGMA_MPS = np.array([0.03, 0.03, 0.04])
-POS_TAU_S = 1.0
-VEL_TAU_S = 0.3
+VEL_SIGMA_MPS = np.array([0.08, 0.15, 0.08])  # N, E, D
+VEL_TAU_S = np.array([4.0, 4.0, 1.0])
+POS_TAU_S = np.array([4.0, 4.0, 2.0])
+# Stationary std of the position error: var = sigma_u^2 tau_u tau_p^2 / (tau_u + tau_p).
+POS_SIGMA_M = VEL_SIGMA_MPS * np.sqrt(VEL_TAU_S * POS_TAU_S**2 / (VEL_TAU_S + POS_TAU_S))
 
 
 class EstimatorNoise:
@@ -41,14 +51,13 @@ class EstimatorNoise:
             return  # no draws: a fleet without noise uses no random numbers here
         n = self.pos.shape[0]
         if not self._started:  # start in the stationary distribution, not at zero
-            self.pos = POS_SIGMA_M * self.rng.standard_normal((n, 3))
             self.vel = VEL_SIGMA_MPS * self.rng.standard_normal((n, 3))
+            self.pos = POS_SIGMA_M * self.rng.standard_normal((n, 3))
             self._started = True
             return
-        for state, sigma, tau in ((self.pos, POS_SIGMA_M, POS_TAU_S), (self.vel, VEL_SIGMA_MPS, VEL_TAU_S)):
-            a = np.exp(-dt_s / tau)
-            state *= a
-            state += np.sqrt(1.0 - a * a) * sigma * self.rng.standard_normal((n, 3))
+        a = np.exp(-dt_s / VEL_TAU_S)
+        self.vel = a * self.vel + np.sqrt(1.0 - a * a) * VEL_SIGMA_MPS * self.rng.standard_normal((n, 3))
+        self.pos = np.exp(-dt_s / POS_TAU_S) * self.pos + self.vel * dt_s
 
     def apply(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if not np.any(self.scale):

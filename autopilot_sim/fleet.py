@@ -26,8 +26,10 @@ from .world import World
 
 log = logging.getLogger("autopilot_sim")
 MAX_SYSID = 250  # PX4 accepts MAV_SYS_ID 1..250; 255 and 245 are the usual GCS ids
-AUTO_FLIGHT_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.LOITER, FlightMode.MISSION, FlightMode.RTL,
-                               FlightMode.LAND})
+AUTO_MODE_CODES = np.array([FlightMode.TAKEOFF, FlightMode.LOITER, FlightMode.MISSION, FlightMode.RTL,
+                            FlightMode.LAND], dtype=np.int8)
+TASK_PARAMS = ("MPC_ACC_HOR", "MPC_JERK_AUTO", "MPC_TKO_SPEED", "MPC_TKO_RAMP_T", "MPC_LAND_ALT1", "MPC_Z_V_AUTO_UP",
+               "COM_SPOOLUP_TIME")
 # mc_pos_control/Takeoff: disarmed, spooling up, ready, ramping the climb limit up, flying.
 TKO_DISARMED, TKO_SPOOLUP, TKO_READY, TKO_RAMPUP, TKO_FLIGHT = range(5)
 
@@ -136,6 +138,7 @@ class Fleet:
         self._capacity_mah = np.array([max(s["BAT1_CAPACITY"], 1.0) for s in stores])
         self._dist_f = np.array([s["SIM_DIST_F"] for s in stores])
         self._noise_scale = np.array([s["SIM_EST_NOISE"] for s in stores])
+        self._task = {name: np.array([s[name] for s in stores]) for name in TASK_PARAMS}
         self._param_versions = versions
 
     def battery_voltage_v(self) -> np.ndarray:
@@ -184,13 +187,19 @@ class Fleet:
     def _frame_update(self) -> None:
         self._refresh_gains()
         self._check_collisions()
+        modes, armed, landed, alt = [], [], [], []
         for v, resting in zip(self.vehicles, self.resting, strict=True):
             v.update(bool(resting))
-            self._flight_task(v)
+            modes.append(v.mode)
+            armed.append(v.armed)
+            landed.append(v.landed)
+            alt.append(v.alt_rel_m)
+        self._flight_tasks(np.array(modes, dtype=np.int8), np.array(armed, dtype=bool), np.array(landed, dtype=bool),
+                           np.array(alt))
         self.noise.advance(self.frame_dt_s, self._noise_scale)
 
-    def _flight_task(self, v: Vehicle) -> None:
-        """What PX4 puts between a mode's target and the position controller, per vehicle.
+    def _flight_tasks(self, modes: np.ndarray, armed: np.ndarray, landed: np.ndarray, alt_m: np.ndarray) -> None:
+        """What PX4 puts between a mode's target and the position controller, for every vehicle.
 
         Trajectory limits: the auto modes' smooth trajectory uses MPC_ACC_HOR and MPC_JERK_AUTO
         (FlightTaskAuto.cpp:696-698), not the manual-mode maxima; a takeoff below MPC_LAND_ALT1
@@ -199,59 +208,52 @@ class Fleet:
         Then the takeoff handling of mc_pos_control (Takeoff.cpp, MulticopterPositionControl.cpp:
         485-527): motors stay at idle for COM_SPOOLUP_TIME after arming and until the mode wants
         to climb; then the velocity loop's climb limit ramps from -g/MPC_Z_VEL_P_ACC to
-        MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T, without vertical feed-forward.
+        MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T, without vertical feed-forward. Vectorised: it runs
+        every frame for the whole fleet.
         """
-        i, p, sp = v.index, v.params, self.setpoints
-        mode = v.mode
-        sp.smooth[i] = mode != FlightMode.OFFBOARD
-        auto = mode in AUTO_FLIGHT_MODES
-        sp.acc_xy_mps2[i] = p["MPC_ACC_HOR"] if auto else np.inf
-        sp.jerk_mps3[i] = p["MPC_JERK_AUTO"] if auto else np.inf
-        sp.acc_up_mps2[i] = np.inf
-        if mode == FlightMode.TAKEOFF:
-            if v.alt_rel_m < p["MPC_LAND_ALT1"]:
-                ramp_t = max(p["MPC_TKO_RAMP_T"], 1e-3)
-                sp.acc_up_mps2[i] = p["MPC_TKO_SPEED"] / ramp_t
-            else:
-                sp.speed_up_mps[i] = p["MPC_Z_V_AUTO_UP"]
+        sp, t, g = self.setpoints, self._task, self.gains
+        sp.smooth[:] = modes != FlightMode.OFFBOARD
+        auto = np.isin(modes, AUTO_MODE_CODES)
+        sp.acc_xy_mps2[:] = np.where(auto, t["MPC_ACC_HOR"], np.inf)
+        sp.jerk_mps3[:] = np.where(auto, t["MPC_JERK_AUTO"], np.inf)
+        takeoff = modes == FlightMode.TAKEOFF
+        low = takeoff & (alt_m < t["MPC_LAND_ALT1"])
+        ramp_t = t["MPC_TKO_RAMP_T"]
+        sp.acc_up_mps2[:] = np.where(low, t["MPC_TKO_SPEED"] / np.maximum(ramp_t, 1e-3), np.inf)
+        high = takeoff & ~low
+        sp.speed_up_mps[high] = t["MPC_Z_V_AUTO_UP"][high]
 
-        state = self.takeoff_state[i]
-        want = sp.motors[i] == MOTORS_FLYING
-        if not v.armed:
-            state = TKO_DISARMED
-        else:
-            if state == TKO_DISARMED:
-                state = TKO_SPOOLUP
-                self._spoolup_from_s[i] = self.time_s
-            if state < TKO_RAMPUP and not v.landed:
-                state = TKO_FLIGHT  # armed in the air (a benchmark's start): nothing to ramp
-            if state == TKO_SPOOLUP and self.time_s - self._spoolup_from_s[i] >= p["COM_SPOOLUP_TIME"] - 1e-9:
-                state = TKO_READY
-            if state == TKO_READY and want:
-                state = TKO_RAMPUP
-                self._tko_progress[i] = 0.0
-            if state == TKO_RAMPUP:
-                ramp_t = p["MPC_TKO_RAMP_T"]
-                step = self.frame_dt_s / ramp_t if ramp_t > self.frame_dt_s else 1.0
-                self._tko_progress[i] += step
-                if self._tko_progress[i] >= 1.0:
-                    state = TKO_FLIGHT
-            if state == TKO_FLIGHT and v.landed and not want:
-                state = TKO_READY
-        self.takeoff_state[i] = state
-        if state < TKO_RAMPUP and want:
-            sp.motors[i] = MOTORS_IDLE
-            if sp.smooth[i]:
-                # Until the ramp starts PX4 re-activates the flight task every cycle
-                # (FlightModeManager.cpp:356-360), which on the ground resets its trajectory to
-                # rest but 0.7 m/s downwards (FlightTaskAuto.cpp:83-87): the climb starts from there.
-                self.controller.vel_smooth[i] = (0.0, 0.0, 0.7)
-                self.controller.acc_smooth[i] = 0.0
-        if state == TKO_RAMPUP:
-            vz_init = -GRAVITY_MPS2 / max(p["MPC_Z_VEL_P_ACC"], 0.01)
-            sp.climb_limit_mps[i] = vz_init + self._tko_progress[i] * (p["MPC_Z_VEL_MAX_UP"] - vz_init)
-        else:
-            sp.climb_limit_mps[i] = np.inf
+        # The takeoff state machine, each transition in Takeoff.cpp's order.
+        state, progress = self.takeoff_state, self._tko_progress
+        want = sp.motors == MOTORS_FLYING
+        state[~armed] = TKO_DISARMED
+        new = armed & (state == TKO_DISARMED)
+        state[new] = TKO_SPOOLUP
+        self._spoolup_from_s[new] = self.time_s
+        state[armed & (state < TKO_RAMPUP) & ~landed] = TKO_FLIGHT  # armed in the air: nothing to ramp
+        spooled = self.time_s - self._spoolup_from_s >= t["COM_SPOOLUP_TIME"] - 1e-9
+        state[(state == TKO_SPOOLUP) & spooled] = TKO_READY
+        start = (state == TKO_READY) & want
+        state[start] = TKO_RAMPUP
+        progress[start] = 0.0
+        ramping = state == TKO_RAMPUP
+        step = np.where(ramp_t > self.frame_dt_s, self.frame_dt_s / np.maximum(ramp_t, 1e-9), 1.0)
+        progress[ramping] += step[ramping]
+        state[ramping & (progress >= 1.0)] = TKO_FLIGHT
+        state[(state == TKO_FLIGHT) & landed & ~want] = TKO_READY
+
+        held = (state < TKO_RAMPUP) & want
+        sp.motors[held] = MOTORS_IDLE
+        # Until the ramp starts PX4 re-activates the flight task every cycle (FlightModeManager.cpp:
+        # 356-360), which on the ground resets its trajectory to rest but 0.7 m/s downwards
+        # (FlightTaskAuto.cpp:83-87): the climb starts from there.
+        reset = held & sp.smooth
+        if reset.any():
+            self.controller.vel_smooth[reset] = (0.0, 0.0, 0.7)
+            self.controller.acc_smooth[reset] = 0.0
+        vz_init = -GRAVITY_MPS2 / np.maximum(g.z_vel_p, 0.01)
+        sp.climb_limit_mps[:] = np.where(state == TKO_RAMPUP, vz_init + progress * (g.vel_up_max_mps - vz_init),
+                                         np.inf)
 
     def estimated_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Position and velocity as the vehicles' estimators report them (NED, world frame):
