@@ -146,7 +146,7 @@ class MissionExecutor:
         """The vehicle is on its work path (past the descent to work altitude, before RTL)."""
         v = self.gcs.vehicle(sysid)
         wp = self._item_to_wp.get(sysid)
-        if wp is None or v.mode != "MISSION" or not 0 <= v.mission_seq < len(wp):
+        if wp is None or v.mode != "MISSION" or self._current_item(sysid) is None:
             return False
         leg = self.plan.leg(sysid)
         return 0 <= wp[v.mission_seq] < len(leg.waypoints_ne) and wp[v.mission_seq - 1] >= 0
@@ -187,6 +187,15 @@ class MissionExecutor:
         if bad:
             # The errors already name their vehicle ("vehicle 2: ..."): no second prefix.
             raise MissionError(f"could not start the mission: {'; '.join(bad.values())}")
+
+    def _current_item(self, sysid: int) -> int | None:
+        """The vehicle's current item of the mission uploaded here, or None while MISSION_CURRENT still
+        describes the mission before it (PX4 reports the old one for a moment after an upload)."""
+        wp = self._item_to_wp.get(sysid)
+        v = self.gcs.vehicle(sysid)
+        if wp is None or v.mission_total != len(wp) or not 0 <= v.mission_seq < len(wp):
+            return None
+        return v.mission_seq
 
     def _vehicle_time_s(self, sysid: int) -> float:
         """The vehicle's own clock (time since boot of its last position): the watchdog's time bounds
@@ -246,20 +255,21 @@ class MissionExecutor:
                 v = self.gcs.vehicle(s)
                 wp = self._item_to_wp[s]
                 breach = self._fence_report(s)
+                seq = self._current_item(s)
                 if v.mode == "MISSION" or breach:
                     with contextlib.suppress(GcsError):
-                        alarm = self.watchdog.update(s, self._vehicle_time_s(s), v.mission_seq, self._position(s),
-                                                     fence_breach=breach)
+                        alarm = self.watchdog.update(s, self._vehicle_time_s(s), -1 if seq is None else seq,
+                                                     self._position(s), fence_breach=breach)
                         if alarm is not None:
                             await self._recall(alarm)
                             raise MissionError(f"{alarm.message}; it was stopped and sent home")
-                if v.mode == "MISSION" and 0 <= v.mission_seq < len(wp):
-                    done_wp = max(wp[v.mission_seq], 0)  # the waypoint it flies towards: those before are done
+                if v.mode == "MISSION" and seq is not None:
+                    done_wp = max(wp[seq], 0)  # the waypoint it flies towards: those before are done
                     if done_wp > self.reached.get(s, 0):
                         self.reached[s] = done_wp
                         last_move[s] = loop.time()
                 if self.reached.get(s, 0) >= len(leg.waypoints_ne) or (
-                        v.mode in ("RTL", "LAND") and v.mission_seq >= len(wp) - 1):
+                        v.mode in ("RTL", "LAND") and seq is not None and seq >= len(wp) - 1):
                     self.reached[s] = len(leg.waypoints_ne)
                     outcome.completed.append(s)
                     self.watchdog.forget(s)
