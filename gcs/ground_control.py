@@ -35,6 +35,7 @@ log = logging.getLogger("gcs")
 FORCE_MAGIC = 21196
 # PX4 refuses to arm in these navigation states; the GCS switches to HOLD first.
 NO_ARM_MODES = frozenset({"RTL", "LAND", "PRECLAND"})
+ARM_SETTLE_S = 10.0  # how long an arm refused "for now" is retried
 
 
 def rtl_layer_m(k: int, base_alt_m: float, layer_m: float = 5.0) -> float:
@@ -290,7 +291,16 @@ class GroundControl:
         v = self.state.vehicle(sysid)
         if v is not None and v.mode in NO_ARM_MODES and not v.armed:
             await self.set_mode(sysid, "HOLD")
-        return await self.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE_MAGIC if force else 0)
+        deadline = self.now() + ARM_SETTLE_S
+        while True:
+            try:
+                return await self.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE_MAGIC if force else 0)
+            except CommandError as exc:
+                # TEMPORARILY_REJECTED is PX4's "not now": a check that settles, e.g. the estimator's
+                # "GPS Vertical Pos Drift too high" for a few seconds after a landing.
+                if exc.result != M.MAV_RESULT_TEMPORARILY_REJECTED or self.now() > deadline:
+                    raise
+            await asyncio.sleep(1.0)
 
     async def disarm(self, sysid: int, force: bool = False):
         return await self.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_MAGIC if force else 0)
