@@ -123,8 +123,10 @@ def test_parameter_set_changes_behaviour(gcs_and_sim):
     stream_setpoints(gcs, 0.3, VELOCITY_MASK, vel=(8.0, 0.0, 0.0))
     assert gcs.set_mode(1, OFFBOARD).result == m.MAV_RESULT_ACCEPTED
     speeds = []
-    end = time.monotonic() + 2.0
-    while time.monotonic() < end:
+    # SIH's airframe (1 N/(m/s) of drag) reaches the 3 m/s limit only through the velocity loop's
+    # integrator, as PX4 SIH does: up to 6 s of wall (24 s of sim), until it is there.
+    end = time.monotonic() + 6.0
+    while time.monotonic() < end and not (speeds and max(speeds) > 2.9):
         gcs.mav.set_position_target_local_ned_send(0, 1, 1, m.MAV_FRAME_LOCAL_NED, VELOCITY_MASK, 0, 0, 0,
                                                    8.0, 0, 0, 0, 0, 0, 0, 0)
         lp = gcs.recv("LOCAL_POSITION_NED", 0.2)
