@@ -306,9 +306,16 @@ def run(args: argparse.Namespace) -> int:
     binary = os.environ.get("PX4_SITL_BIN")
     px4 = None
     if binary and not args.skip_px4:
-        runs = []
-        for _ in range(max(1, args.px4_runs)):
-            runs.append(run_px4(Path(binary)))
+        runs, failures = [], 0
+        while len(runs) < max(1, args.px4_runs):
+            try:
+                runs.append(run_px4(Path(binary)))
+            except (TimeoutError, RuntimeError) as exc:  # a loaded machine can stall PX4 SITL (it is not lockstep)
+                failures += 1
+                print(f"px4 flight failed ({exc}); {failures} so far", file=sys.stderr)
+                if failures > args.px4_runs:
+                    raise
+                continue
             print(f"px4 run {len(runs)}: {json.dumps(runs[-1])}", file=sys.stderr)
         px4 = {k: round(statistics.median(r[k] for r in runs), 3) for k in FIGURES}
     ratio, ok = compare(emu, px4) if px4 else (None, None)
