@@ -262,7 +262,7 @@ class CascadedController:
         # (which lags the command while it tilts) arrives when the setpoint wants it.
         acc_ff = self.acc_smooth + (ATTITUDE_LAG_S / dt_s) * jerk + self._acc_sp
         # No vertical feed-forward while the takeoff ramp runs: PX4 drops it so the ramp alone
-        # lifts the vehicle (MulticopterPositionControl.cpp:496-499).
+        # lifts the vehicle (MulticopterPositionControl.cpp:510-513).
         acc_ff[:, 2] = np.where(sp.climb_limit_mps < np.inf, 0.0, acc_ff[:, 2])
 
         vel_sp = self.vel_smooth.copy()

@@ -205,8 +205,8 @@ class Fleet:
         (FlightTaskAuto.cpp:696-698), not the manual-mode maxima; a takeoff below MPC_LAND_ALT1
         climbs at MPC_TKO_SPEED with its acceleration capped at MPC_TKO_SPEED/MPC_TKO_RAMP_T,
         above it at MPC_Z_V_AUTO_UP (FlightTaskAuto.cpp:712-731). OFFBOARD has no trajectory.
-        Then the takeoff handling of mc_pos_control (Takeoff.cpp, MulticopterPositionControl.cpp:
-        485-527): motors stay at idle for COM_SPOOLUP_TIME after arming and until the mode wants
+        Then the takeoff handling of mc_pos_control (Takeoff.cpp:49-133, MulticopterPositionControl.cpp:
+        467-535): motors stay at idle for COM_SPOOLUP_TIME after arming and until the mode wants
         to climb; then the velocity loop's climb limit ramps from -g/MPC_Z_VEL_P_ACC to
         MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T, without vertical feed-forward. Vectorised: it runs
         every frame for the whole fleet.
