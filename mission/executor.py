@@ -87,6 +87,7 @@ class MissionExecutor:
         self._pending_water: dict[int, dict] = {}
         self._sampled: set[tuple[int, int]] = set()  # (vehicle, site) whose readings are stored in this run
         self._site_items: dict[int, set[int]] = {}  # vehicle -> indices of its site hovers (NAV_LOITER_TIME)
+        self._on_item: dict[int, tuple[int, float]] = {}  # vehicle -> (current item, GCS time it began)
         self._item_to_wp: dict[int, list[int]] = {}
         self._unsubscribe: Callable[[], None] | None = None
         self._flight: FormationFlight | None = None
@@ -127,7 +128,12 @@ class MissionExecutor:
                 return  # a sampler that reports a site twice (PX4 repeats MISSION_ITEM_REACHED) counts once
             v = self.gcs.vehicle(sysid)
             hovers = self._site_items.get(sysid, set())
-            if v.mission_reached not in hovers and v.mission_seq - 1 not in hovers:
+            # The hover's MISSION_ITEM_REACHED and MISSION_CURRENT may reach the GCS after the payload's
+            # forwarded readings (PX4 sends them on each link separately): a vehicle that has hovered
+            # on the site item for most of the hover counts too.
+            seq, since = self._on_item.get(sysid, (-1, math.inf))
+            hovered = seq in hovers and self.gcs.now() - since >= 0.5 * self.plan.leg(sysid).hover_s / self.time_scale
+            if v.mission_reached not in hovers and v.mission_seq - 1 not in hovers and not hovered:
                 log.info("vehicle %d: site %d reading outside a site hover (item %d) ignored", sysid, site,
                          v.mission_seq)
                 return  # e.g. a transit waypoint above the site: the sample belongs to the hover
@@ -263,6 +269,8 @@ class MissionExecutor:
                         if alarm is not None:
                             await self._recall(alarm)
                             raise MissionError(f"{alarm.message}; it was stopped and sent home")
+                if seq is not None and self._on_item.get(s, (None,))[0] != seq:
+                    self._on_item[s] = (seq, self.gcs.now())
                 if v.mode == "MISSION" and seq is not None:
                     done_wp = max(wp[seq], 0)  # the waypoint it flies towards: those before are done
                     if done_wp > self.reached.get(s, 0):
