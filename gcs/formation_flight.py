@@ -37,6 +37,10 @@ STALE_S = 1.0
 FLEET_SILENCE_S = 3.0
 WARMUP_S = 0.5  # setpoints stream this long before OFFBOARD is requested
 BATCH_WINDOW = 0.5  # after the first sample of a cycle, wait at most this many periods for the rest
+INTRUDER_LOOKAHEAD_S = 5.0  # an intruder's vertical band stretches along its climb this far ahead
+# A sample older than this (vehicle seconds) is not extrapolated further: past it the velocity says
+# little about where the vehicle is, and the stale-vehicle logic takes over.
+MAX_EXTRAPOLATION_S = 0.5
 
 
 def stale_vehicles(now_s: float, last_seen_s: np.ndarray, active: np.ndarray, loop_gap_s: float) -> np.ndarray:
@@ -50,6 +54,18 @@ def stale_vehicles(now_s: float, last_seen_s: np.ndarray, active: np.ndarray, lo
     if stale.any() and stale[active].all() and now_s - last_seen_s[active].max() <= FLEET_SILENCE_S:
         return np.zeros_like(stale)
     return stale
+
+
+def within_vertical_band(track_down_m: np.ndarray, climb_mps: np.ndarray, cluster_down_m: np.ndarray,
+                         band_m: float, lookahead_s: float | None = None) -> np.ndarray:
+    """Which intruders share the cluster's heights: track k's band is its down coordinate +-
+    band_m, stretched along its climb (climb_mps up, so down falls) over lookahead_s, and it
+    counts when that band overlaps [min, max] of the cluster's down coordinates."""
+    lookahead_s = INTRUDER_LOOKAHEAD_S if lookahead_s is None else lookahead_s
+    later = track_down_m - climb_mps * lookahead_s
+    lo = np.minimum(track_down_m, later) - band_m
+    hi = np.maximum(track_down_m, later) + band_m
+    return (hi >= np.min(cluster_down_m)) & (lo <= np.max(cluster_down_m))
 
 
 def _finite(x: float) -> float | None:
@@ -94,6 +110,7 @@ class FormationPlan:
     safety: bool = True
     obstacles: Obstacles | None = None  # static, fleet frame, 2-D
     intruder_radius_m: float = 1.5
+    intruder_band_m: float = 10.0  # vertical half-height of an intruder's protected band
     use_adsb: bool = True
 
 
@@ -139,22 +156,26 @@ class FormationFlight:
             t.append(v.local_time_s)
         return np.array(pos), np.array(vel), np.array(t)
 
-    def obstacles(self) -> Obstacles | None:
+    def obstacles(self, cluster_down_m: np.ndarray | None = None) -> Obstacles | None:
+        """The map's obstacles plus the ADS-B intruders at the cluster's height, fleet frame, 2-D.
+
+        cluster_down_m: the active vehicles' down coordinates; an intruder counts only while its
+        vertical band (plan.intruder_band_m either side, widened along its climb over
+        INTRUDER_LOOKAHEAD_S) overlaps the cluster's heights. Without it every track counts."""
         parts = [] if self.plan.obstacles is None else [self.plan.obstacles]
         if self.plan.use_adsb and self.gcs.state.adsb:
             tracks = list(self.gcs.state.adsb.values())
-            p = self.frame.ned([t.lat_deg for t in tracks], [t.lon_deg for t in tracks], [t.alt_m for t in tracks])
-            p = np.atleast_2d(p)
-            hdg = np.radians([t.heading_deg for t in tracks])
-            spd = np.array([t.speed_mps for t in tracks])
-            parts.append(Obstacles(p[:, :2], np.full(len(tracks), self.plan.intruder_radius_m),
-                                   vel_mps=np.column_stack([spd * np.cos(hdg), spd * np.sin(hdg)])))
-        if not parts:
-            return None
-        if len(parts) == 1:
-            return parts[0]
-        return Obstacles(np.vstack([o.pos_m for o in parts]), np.concatenate([o.radius_m for o in parts]),
-                         vel_mps=np.vstack([o.vel_mps for o in parts]))
+            p = np.atleast_2d(self.frame.ned([t.lat_deg for t in tracks], [t.lon_deg for t in tracks],
+                                             [t.alt_m for t in tracks]))
+            climb = np.array([t.climb_mps for t in tracks])
+            near = (np.ones(len(tracks), dtype=bool) if cluster_down_m is None or len(cluster_down_m) == 0
+                    else within_vertical_band(p[:, 2], climb, cluster_down_m, self.plan.intruder_band_m))
+            if near.any():
+                hdg = np.radians([t.heading_deg for t in tracks])[near]
+                spd = np.array([t.speed_mps for t in tracks])[near]
+                parts.append(Obstacles(p[near, :2], np.full(int(near.sum()), self.plan.intruder_radius_m),
+                                       vel_mps=np.column_stack([spd * np.cos(hdg), spd * np.sin(hdg)])))
+        return Obstacles.merge(parts) if parts else None
 
     # -- entering and leaving offboard -------------------------------------------------------------------
     def _send(self, idx: np.ndarray, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, yaw: float) -> None:
@@ -266,14 +287,19 @@ class FormationFlight:
             chain = ReferenceState(chain.pos_m[keep], chain.vel_mps[keep], chain.acc_mps2[keep], chain.jerk_mps3[keep])
             self._build()
         idx = np.flatnonzero(self._active)
-        p, v = pos[idx], vel[idx]
+        measured_p, v = pos[idx], vel[idx]
+        # Where each vehicle is now, not when its sample left: a sample that waited in the socket
+        # (a loaded host, a straggler keeping last cycle's sample) is older by a period or more,
+        # metres at cruise speed, which the one-step barrier would otherwise never see.
+        age_s = np.clip((loop_now - seen[idx]) * self.time_scale, 0.0, MAX_EXTRAPOLATION_S)
+        p = measured_p + v * age_s[:, None]
         far = self.tracker.needs_reseed(chain.pos_m, p)
         chain.pos_m[far], chain.vel_mps[far] = p[far], v[far]
         self.tracker.update(chain.pos_m, p, max(dt_s, 1e-3))
         dt = max(dt_s, 1e-3)
         chain = self.controller.advance(chain, self.plan.reference, t_s, dt, substeps=max(1, round(dt / 0.02)))
         sp_pos, sp_vel, sp_acc = chain.pos_m + self.tracker.offset_m, chain.vel_mps.copy(), chain.acc_mps2.copy()
-        obstacles = self.obstacles()
+        obstacles = self.obstacles(p[:, 2])
         if self.safety is not None:
             res = self.safety.solve(p[:, :2], v[:, :2], chain.acc_mps2[:, :2], self.plan.vehicle_radius_m, obstacles)
             self.stats.fallbacks += int(res.fallback)
@@ -294,11 +320,13 @@ class FormationFlight:
         self._send(idx, sp_pos, sp_vel, sp_acc, heading)
         sent = self.gcs.now()
         self.stats.setpoint_age_ms.extend(((sent - seen[idx]) * 1e3).tolist())
+        # The record is of measured positions (each at its own sample time), not of the extrapolation.
         if len(idx) > 1:
-            d = np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=2)
+            d = np.linalg.norm(measured_p[:, None, :2] - measured_p[None, :, :2], axis=2)
             off_diag = d[~np.eye(len(idx), dtype=bool)]
             self.stats.min_separation_m = min(self.stats.min_separation_m, float(off_diag.min()))
         if obstacles is not None:
-            clearance = np.linalg.norm(p[:, None, :2] - obstacles.pos_m[None, :, :2], axis=2) - obstacles.radius_m
+            clearance = (np.linalg.norm(measured_p[:, None, :2] - obstacles.pos_m[None, :, :2], axis=2)
+                         - obstacles.radius_m)
             self.stats.min_obstacle_clearance_m = min(self.stats.min_obstacle_clearance_m, float(clearance.min()))
         return chain

@@ -96,6 +96,26 @@ class Obstacles:
     def empty(cls, dim: int) -> Obstacles:
         return cls(pos_m=np.zeros((0, dim)), radius_m=np.zeros(0))
 
+    @classmethod
+    def merge(cls, parts: list[Obstacles]) -> Obstacles:
+        """One set holding every obstacle of parts, each with all of its own fields (margin,
+        velocity, growth rate, vertical extent): nothing of one part is lost to another's defaults."""
+        if not parts:
+            raise ControlError("merge needs at least one set of obstacles")
+        dims = {o.dim for o in parts}
+        if len(dims) != 1:
+            raise ControlError(f"cannot merge obstacles of dimensions {sorted(dims)}")
+        if len(parts) == 1:
+            return parts[0]
+        three_d = dims == {3}
+        return cls(pos_m=np.vstack([o.pos_m for o in parts]),
+                   radius_m=np.concatenate([o.radius_m for o in parts]),
+                   vel_mps=np.vstack([o.vel_mps for o in parts]),
+                   radius_rate_mps=np.concatenate([o.radius_rate_mps for o in parts]),
+                   margin_m=np.concatenate([np.asarray(o.margin_m) for o in parts]),
+                   z_min_m=np.concatenate([o.z_min_m for o in parts]) if three_d else None,
+                   z_max_m=np.concatenate([o.z_max_m for o in parts]) if three_d else None)
+
     def predicted(self, dt_s: float) -> Obstacles:
         """The obstacles dt_s later under constant velocity and growth rate (radius kept >= 0)."""
         shift = self.vel_mps * dt_s
