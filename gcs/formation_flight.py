@@ -37,6 +37,7 @@ STALE_S = 1.0
 FLEET_SILENCE_S = 3.0
 WARMUP_S = 0.5  # setpoints stream this long before OFFBOARD is requested
 BATCH_WINDOW = 0.5  # after the first sample of a cycle, wait at most this many periods for the rest
+ADSB_TIMEOUT_S = 10.0  # a track not heard from for this long (vehicle seconds) is no longer avoided
 INTRUDER_LOOKAHEAD_S = 5.0  # an intruder's vertical band stretches along its climb this far ahead
 # A sample older than this (vehicle seconds) is not extrapolated further: past it the velocity says
 # little about where the vehicle is, and the stale-vehicle logic takes over.
@@ -164,17 +165,26 @@ class FormationFlight:
         INTRUDER_LOOKAHEAD_S) overlaps the cluster's heights. Without it every track counts."""
         parts = [] if self.plan.obstacles is None else [self.plan.obstacles]
         if self.plan.use_adsb and self.gcs.state.adsb:
-            tracks = list(self.gcs.state.adsb.values())
+            now = self.gcs.now()
+            tracks = [t for t in self.gcs.state.adsb.values() if (now - t.time_s) * self.time_scale <= ADSB_TIMEOUT_S]
+        else:
+            tracks = []
+        if tracks:
             p = np.atleast_2d(self.frame.ned([t.lat_deg for t in tracks], [t.lon_deg for t in tracks],
                                              [t.alt_m for t in tracks]))
+            hdg = np.radians([t.heading_deg for t in tracks])
+            spd = np.array([t.speed_mps for t in tracks])
             climb = np.array([t.climb_mps for t in tracks])
+            vel = np.column_stack([spd * np.cos(hdg), spd * np.sin(hdg), -climb])
+            # A transponder reports at a couple of hertz: move each track on by its age (half a
+            # second at 4 m/s is 2 m), as the vehicles' own samples are.
+            age_s = np.array([(now - t.time_s) * self.time_scale for t in tracks])
+            p = p + vel * np.clip(age_s, 0.0, None)[:, None]
             near = (np.ones(len(tracks), dtype=bool) if cluster_down_m is None or len(cluster_down_m) == 0
                     else within_vertical_band(p[:, 2], climb, cluster_down_m, self.plan.intruder_band_m))
             if near.any():
-                hdg = np.radians([t.heading_deg for t in tracks])[near]
-                spd = np.array([t.speed_mps for t in tracks])[near]
                 parts.append(Obstacles(p[near, :2], np.full(int(near.sum()), self.plan.intruder_radius_m),
-                                       vel_mps=np.column_stack([spd * np.cos(hdg), spd * np.sin(hdg)])))
+                                       vel_mps=vel[near, :2]))
         return Obstacles.merge(parts) if parts else None
 
     # -- entering and leaving offboard -------------------------------------------------------------------

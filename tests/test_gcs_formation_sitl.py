@@ -168,9 +168,9 @@ def test_formation_avoids_an_obstacle_and_an_intruder_without_collision(tmp_path
         stats = asyncio.run(asyncio.wait_for(scenario(sim), 240))
         log = sim.log()
     assert "CRASH" not in log, log  # the emulator's own collision detector stayed silent
-    assert stats.filter_active_ticks > 0  # the safety filter did something
-    assert stats.min_obstacle_clearance_m > 0.3
-    assert stats.min_separation_m > 1.0
+    assert stats.filter_active_ticks > 0, stats.summary()  # the safety filter did something
+    assert stats.min_obstacle_clearance_m > 0.3, stats.summary()
+    assert stats.min_separation_m > 1.0, stats.summary()
 
 
 def test_a_dropped_link_triggers_that_vehicles_failsafe_while_the_rest_keep_formation(tmp_path):

@@ -92,3 +92,20 @@ def test_a_descending_intruder_counts_before_it_reaches_the_cluster():
     assert within_vertical_band(np.array([-60.0]), np.array([10.0]), cluster, 10.0, 5.0).tolist() == [False]
     # 25 m below the lowest vehicle's band edge... at 1 m down (underground reads as below).
     assert within_vertical_band(np.array([16.0]), np.array([0.0]), cluster, 10.0, 5.0).tolist() == [False]
+
+
+def test_intruder_tracks_are_moved_on_by_their_age_and_forgotten_when_silent():
+    clock = {"t": 100.0}
+    gcs = GroundControl(clock=lambda: clock["t"])
+    for k in range(2):
+        _vehicle(gcs, k + 1, 5.0 * k)
+    plan = FormationPlan(Formation.custom(np.array([[0.0, 0.0], [5.0, 0.0]]), "line"),
+                         lambda t: Leader(np.zeros(3), np.zeros(3)))
+    flight = FormationFlight(gcs, [1, 2], plan, FleetFrame(LAT, LON, ALT), time_scale=2.0)
+    _intruder(gcs, 7, ALT + 15.0)  # heading 90 deg (east) at 4 m/s
+    east0 = flight.obstacles(np.array([-15.0])).pos_m[0, 1]
+    clock["t"] += 0.25  # half a vehicle second at 2x
+    moved = flight.obstacles(np.array([-15.0])).pos_m[0]
+    assert moved[1] - east0 == pytest.approx(2.0, abs=1e-6) and moved[0] == pytest.approx(0.0, abs=0.05)
+    clock["t"] += 5.0  # 10.5 vehicle seconds after the last report
+    assert flight.obstacles(np.array([-15.0])) is None
