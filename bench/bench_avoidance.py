@@ -107,6 +107,7 @@ import numpy as np
 
 from autopilot_sim.batch_plant import BatchPlant
 from gcs.control.barrier import Obstacles
+from gcs.control.geometry import clip_norm
 from gcs.control.mpc import EventTrigger, EventTriggeredMpc, MpcConfig
 from gcs.control.safety import SafetyConfig, SafetyFilter
 
@@ -363,11 +364,6 @@ class Command:
     u: np.ndarray
 
 
-def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
-
-
 class GuideField:
     """The static map's shortest-path guidance, the same for every method: for each goal a
     path-distance field (Dijkstra on an 8-connected 0.5 m grid over the arena; cells within
@@ -477,7 +473,7 @@ def nominal_velocity(pos: np.ndarray, goal: np.ndarray, uav: dict, guide: GuideF
 
 
 def accel_towards(v_des: np.ndarray, vel: np.ndarray, uav: dict) -> np.ndarray:
-    return _clip_norm((v_des - vel) / 0.4, uav["a_max_mps2"])
+    return clip_norm((v_des - vel) / 0.4, uav["a_max_mps2"])
 
 
 class NoneMethod:
@@ -523,7 +519,7 @@ class ApfMethod(NoneMethod):
                          dist - 2 * self.uav["radius_m"] - CTRL_MARGIN_M, np.inf)
         rel = gvel[:, :, None] - gvel[:, None, :]
         rep += self._push(diff.reshape(n, N_UAV, 2), clear.reshape(n, N_UAV), rel.reshape(n, N_UAV, 2))
-        v_des = _clip_norm(v + _clip_norm(rep, 2 * self.uav["v_max_mps"]), self.uav["v_max_mps"])
+        v_des = clip_norm(v + clip_norm(rep, 2 * self.uav["v_max_mps"]), self.uav["v_max_mps"])
         return Command("acc", w.pos, w.vel, accel_towards(v_des, w.vel, self.uav))
 
     def _push(self, diff: np.ndarray, clear: np.ndarray, rel_vel: np.ndarray) -> np.ndarray:

@@ -7,7 +7,17 @@ import pytest
 
 from gcs.control.barrier import Obstacles, obstacle_h
 from gcs.control.errors import ControlError
-from gcs.control.mpc import DcbfMpc, EventTrigger, EventTriggeredMpc, MpcConfig, Plan, Traffic, rollout
+from gcs.control.mpc import (
+    TRIGGER_REASONS,
+    DcbfMpc,
+    EventTrigger,
+    EventTriggeredMpc,
+    MpcConfig,
+    Traffic,
+    rollout,
+    trigger_batch,
+)
+from gcs.control.qp import QpProblem, QpResult
 from tests.test_control_safety import check_against_scipy
 
 CFG = MpcConfig(dt_s=0.2, horizon=12, a_max_mps2=3.0, v_max_mps=4.0)
@@ -32,13 +42,26 @@ def _fly(cfg: MpcConfig, pos: np.ndarray, goal: np.ndarray, obs: Obstacles, step
 def test_osqp_matches_scipy_on_the_mpc_qp() -> None:
     cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=1, slots=3,
                     osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 200000, "polishing": True})
-    mpc = DcbfMpc(cfg)
-    mpc._keep_problem = True
+    seen: list[tuple[QpProblem, QpResult]] = []
+    mpc = DcbfMpc(cfg, observer=lambda prob, ans, uavs: seen.append((prob, ans)))
     traffic = Traffic(np.array([[[6.0, -2.0 + 0.8 * k] for k in range(6)]]), np.array([0.4]), np.array([-1]))
     res = mpc.solve(np.array([[3.0, 0.0]]), np.array([[2.0, 0.0]]), np.array([[20.0, 0.0]]), 0.4,
                     obstacles=OBSTACLE, traffic=traffic)
-    assert res.success and res.sqp_iterations == 1
-    check_against_scipy(mpc.qp, atol=1e-3, rtol=1e-4)
+    assert res.success and res.sqp_iterations == 1 and len(seen) == 1
+    prob, ans = seen[0]
+    assert ans.success and prob.violation(ans.x) < 1e-6
+    check_against_scipy(_Observed(prob, ans), atol=1e-3, rtol=1e-4)
+
+
+class _Observed:
+    """An observed QP in the shape check_against_scipy reads (problem() and last.x / last.y)."""
+
+    def __init__(self, prob: QpProblem, ans: QpResult) -> None:
+        self._prob, self.last = prob, ans
+
+    def problem(self):
+        p = self._prob
+        return p.p_upper(), p.q, p.a, p.l, p.u
 
 
 def test_fixed_sparsity_one_setup_per_batch_bucket_and_norm_limits() -> None:
@@ -101,47 +124,76 @@ def test_unavoidable_obstacle_gives_least_violating_plan_without_raising() -> No
 
 
 # -- event triggering ---------------------------------------------------------------------------
-def _straight_plan(speed: float = 2.0, steps: int = 10, dt: float = 0.2) -> Plan:
-    u = np.zeros((1, steps, 2))
-    p, v = rollout(np.zeros((1, 2)), np.array([[speed, 0.0]]), u, dt)
-    return Plan(p[0], v[0], u[0], dt)
+TRIG_CFG = MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0)
+
+
+def _straight_plan(speed: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """(H+1, d) positions and velocities of a plan along the x axis at `speed`."""
+    u = np.zeros((1, TRIG_CFG.horizon, 2))
+    p, v = rollout(np.zeros((1, 2)), np.array([[speed, 0.0]]), u, TRIG_CFG.dt_s)
+    return p[0], v[0]
+
+
+def _reasons(trig: EventTrigger, plan: tuple[np.ndarray, np.ndarray] | None, offset: int, pos: np.ndarray,
+             vel: np.ndarray, obstacles: Obstacles | None = None, other_plan: np.ndarray | None = None,
+             other_owner: int = 1) -> tuple[str, ...]:
+    """trigger_batch's reasons for UAV 0 (checked; rad 0.4); UAV 1 (not checked) publishes
+    other_plan, and other_owner = 0 makes that plan UAV 0's own."""
+    hor = TRIG_CFG.horizon
+    plan_pos, plan_vel = (np.zeros((hor + 1, 2)),) * 2 if plan is None else plan
+    published = np.zeros((2, hor + 1, 2))
+    published[0] = np.concatenate([plan_pos[offset:], np.repeat(plan_pos[-1:], offset, 0)])
+    if other_plan is not None:
+        extra = hor + 1 - other_plan.shape[0]  # continued at its last velocity past its end
+        step = other_plan[-1] - other_plan[-2]
+        published[1] = np.concatenate([other_plan, other_plan[-1] + np.arange(1, extra + 1)[:, None] * step])
+    pairs = (np.array([0, 1]), np.array([1, 0])) if other_owner == 1 else (np.array([0]), np.array([0]))
+    if other_plan is None:
+        pairs = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
+    masks = trigger_batch(trig, TRIG_CFG, np.array([plan is not None, False]), np.array([offset, 0]),
+                          np.stack([plan_pos, plan_pos]), np.stack([plan_vel, plan_vel]),
+                          np.stack([pos, pos]), np.stack([vel, vel]), np.full(2, 0.4), obstacles, published,
+                          pairs, np.array([True, False]))
+    assert not any(m[1] for m in masks.values())  # UAV 1 is not checked
+    return tuple(r for r in TRIGGER_REASONS if masks[r][0])
 
 
 def test_event_trigger_fires_on_exactly_its_conditions() -> None:
     trig = EventTrigger(dt_s=0.2, pair_margin_m=0.2, min_remaining_steps=3, pos_tol_m=0.3, vel_tol_mps=0.5)
     plan = _straight_plan()  # x = 0.4 k along the axis, k = 0..10
-    at = (plan, 2, plan.pos_m[2], plan.vel_mps[2], 0.4)
+    at = (plan, 2, plan[0][2], plan[1][2])
     far = Obstacles(pos_m=np.array([[2.0, 5.0]]), radius_m=np.array([1.0]), margin_m=0.3)
     near = Obstacles(pos_m=np.array([[3.0, 1.9]]), radius_m=np.array([1.0]), margin_m=0.3)  # clear by 0.2 m
-    assert trig.check(*at) == ()
-    assert trig.check(*at, obstacles=far) == ()
-    assert trig.check(*at, obstacles=near) == ()
+    assert _reasons(trig, *at) == ()
+    assert _reasons(trig, *at, obstacles=far) == ()
+    assert _reasons(trig, *at, obstacles=near) == ()
     # Condition 1 (eq 37): an obstacle on the rest of the path ...
     on_path = Obstacles(pos_m=np.array([[3.0, 1.5]]), radius_m=np.array([1.0]), margin_m=0.3)
-    assert trig.check(*at, obstacles=on_path) == ("obstacle",)
+    assert _reasons(trig, *at, obstacles=on_path) == ("obstacle",)
     # ... also one that is only predicted to get there (moving) or to grow into it.
     moving = Obstacles(pos_m=np.array([[3.0, 6.0]]), radius_m=np.array([1.0]), vel_mps=np.array([[0.0, -5.0]]))
     growing = Obstacles(pos_m=np.array([[3.0, 2.0]]), radius_m=np.array([1.0]), radius_rate_mps=np.array([1.0]))
-    assert trig.check(*at, obstacles=moving) == ("obstacle",)
-    assert trig.check(*at, obstacles=growing) == ("obstacle",)
+    assert _reasons(trig, *at, obstacles=moving) == ("obstacle",)
+    assert _reasons(trig, *at, obstacles=growing) == ("obstacle",)
     # An obstacle behind the UAV (only on the part of the plan already flown) does not count.
     behind = Obstacles(pos_m=np.array([[0.0, 0.0]]), radius_m=np.array([0.3]))
-    assert trig.check(*at, obstacles=behind) == ()
+    assert _reasons(trig, *at, obstacles=behind) == ()
     # Condition 2 (eq 38): another UAV's plan comes within r_i + r_j + margin.
     k = np.arange(9)[:, None]
-    crossing = Traffic((np.array([4.0, -4.0]) + k * [0.0, 0.5])[None], 0.4, -1)  # at (4, 0) when we are
-    parallel = Traffic((np.array([0.8, 1.1]) + k * [0.4, 0.0])[None], 0.4, -1)  # 1.1 m abeam: clear
-    assert trig.check(*at, traffic=crossing) == ("uav_conflict",)
-    assert trig.check(*at, traffic=parallel) == ()
-    own = Traffic((plan.pos_m[2:])[None], 0.4, 7)  # our own published plan is not a conflict
-    assert trig.check(*at, traffic=own, self_index=7) == ()
+    crossing = np.array([4.0, -4.0]) + k * [0.0, 0.5]  # at (4, 0) when we are
+    parallel = np.array([0.8, 1.1]) + k * [0.4, 0.0]  # 1.1 m abeam: clear
+    assert _reasons(trig, *at, other_plan=crossing) == ("uav_conflict",)
+    assert _reasons(trig, *at, other_plan=parallel) == ()
+    # Our own published plan is not a conflict.
+    assert _reasons(trig, *at, other_plan=plan[0][2:], other_owner=0) == ()
     # Additions: no plan, plan running out, state off the plan.
-    assert trig.check(None, 0, np.zeros(2), np.zeros(2), 0.4) == ("no_plan",)
-    assert trig.check(plan, 8, plan.pos_m[8], plan.vel_mps[8], 0.4) == ("plan_exhausted",)
-    assert trig.check(plan, 2, plan.pos_m[2] + [0.0, 0.5], plan.vel_mps[2], 0.4) == ("state_deviation",)
-    assert trig.check(plan, 2, plan.pos_m[2], plan.vel_mps[2] + 1.0, 0.4) == ("state_deviation",)
-    both = trig.check(*at, obstacles=on_path, traffic=crossing)
-    assert both == ("obstacle", "uav_conflict")
+    assert _reasons(trig, None, 0, np.zeros(2), np.zeros(2)) == ("no_plan",)
+    assert _reasons(trig, plan, 8, plan[0][8], plan[1][8]) == ("plan_exhausted",)
+    assert _reasons(trig, plan, 2, plan[0][2] + [0.0, 0.5], plan[1][2]) == ("state_deviation",)
+    assert _reasons(trig, plan, 2, plan[0][2], plan[1][2] + 1.0) == ("state_deviation",)
+    assert _reasons(trig, *at, obstacles=on_path, other_plan=crossing) == ("obstacle", "uav_conflict")
+    always = EventTrigger(dt_s=0.2, min_remaining_steps=3, always=True)
+    assert _reasons(always, *at) == ("always",)
 
 
 def _two_uav_scene(trigger_always: bool) -> tuple[EventTriggeredMpc, float, float, np.ndarray]:

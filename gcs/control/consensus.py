@@ -29,6 +29,7 @@ import scipy.sparse as sp
 
 from .errors import ControlError
 from .formation import Formation
+from .geometry import clip_norm
 from .graph import Graph
 from .linear_model import GRAVITY_MPS2
 
@@ -142,11 +143,6 @@ def project_velocity(v: np.ndarray, limits: Limits, heading_rad: float) -> np.nd
     return np.where(inside, out, np.where(ok_disc, on_disc, on_line))
 
 
-def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(v, axis=1, keepdims=True)
-    return v * np.minimum(1.0, limit / np.maximum(n, 1e-12))
-
-
 def _drop_outward(x: np.ndarray, unit: np.ndarray, rows: np.ndarray) -> None:
     """In place: remove from x[rows, :2] its positive component along the unit vectors `unit`."""
     outward = np.sum(x[rows, :2] * unit, axis=1)
@@ -224,7 +220,7 @@ class ConsensusFormation:
     def project(self, s: ReferenceState, heading_rad: float) -> None:
         """Enforce eq 18 on the chain state in place."""
         lim = self.limits
-        s.jerk_mps3[:, :2] = _clip_norm(s.jerk_mps3[:, :2], lim.jerk_max_mps3)
+        s.jerk_mps3[:, :2] = clip_norm(s.jerk_mps3[:, :2], lim.jerk_max_mps3)
         s.jerk_mps3[:, 2] = 0.0
         a_max = lim.horizontal_acc_max_mps2
         acc_norm = np.linalg.norm(s.acc_mps2[:, :2], axis=1)
@@ -234,7 +230,7 @@ class ConsensusFormation:
             # the jerk state (it would have to unwind before the acceleration can turn, which is
             # an overshoot); keep only its tangential and inward parts.
             _drop_outward(s.jerk_mps3, s.acc_mps2[at_limit, :2] / acc_norm[at_limit, None], at_limit)
-        s.acc_mps2[:, :2] = _clip_norm(s.acc_mps2[:, :2], a_max)
+        s.acc_mps2[:, :2] = clip_norm(s.acc_mps2[:, :2], a_max)
         s.acc_mps2[:, 2] = np.clip(s.acc_mps2[:, 2], -lim.vertical_acc_max_mps2, lim.vertical_acc_max_mps2)
         v = s.vel_mps
         projected = project_velocity(v[:, :2], lim, heading_rad)

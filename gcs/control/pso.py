@@ -31,6 +31,7 @@ import numpy as np
 
 from .consensus import Limits, project_velocity
 from .errors import ControlError
+from .geometry import clip_norm
 
 
 @dataclass(frozen=True)
@@ -60,11 +61,6 @@ class PsoResult:
 
 def _project(v: np.ndarray, limits: Limits, heading_rad: float) -> np.ndarray:
     return project_velocity(v, limits, heading_rad)
-
-
-def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
-    norm = np.linalg.norm(x, axis=-1, keepdims=True)
-    return x * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
 
 
 def _drop_outward(x: np.ndarray, unit: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -148,12 +144,12 @@ class VelocityPso:
         jk = np.broadcast_to(jerk[:, None, :], shape).copy()
         out = np.empty(shape[:2] + (st.horizon_steps, 2))
         for k in range(st.horizon_steps * st.substeps):
-            jk = _clip_norm(jk + h * (-kv * (v - cand) - ka * a - kj * jk), j_max)
+            jk = clip_norm(jk + h * (-kv * (v - cand) - ka * a - kj * jk), j_max)
             a = a + h * jk
             a_norm = np.linalg.norm(a, axis=-1, keepdims=True)
             at_limit = a_norm[..., 0] >= a_max
             jk = _drop_outward(jk, a / np.maximum(a_norm, 1e-12), at_limit)
-            a = _clip_norm(a, a_max)
+            a = clip_norm(a, a_max)
             v_new = v + h * a
             v_proj = _project(v_new, lim, heading_rad)
             push = v_new - v_proj

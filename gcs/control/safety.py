@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from .barrier import CbfRows, FloatArray, IntArray, Obstacles, next_h, obstacle_h, obstacle_rows, uav_pair_rows
 from .errors import ControlError
+from .geometry import ball_pairs, clip_norm, close_pairs, inscribed_polygon
 
 BoolArray = npt.NDArray[np.bool_]
 
@@ -181,12 +182,6 @@ class SafetyConfig:
 
 
 
-def _clip_rows(vec: FloatArray, limit: FloatArray) -> FloatArray:
-    """Each row scaled down to norm <= limit (a solver-tolerance clean-up, never a big change)."""
-    norm = np.linalg.norm(vec, axis=1)
-    return vec * np.minimum(1.0, limit / np.maximum(norm, 1e-12))[:, None]
-
-
 def braking_gamma(dt_s: float, a_max_mps2: FloatArray, v_max_mps: FloatArray, obstacle_speed_mps: float = 0.0) -> float:
     """The largest gamma whose D-CBF the UAVs can actually follow when braking.
 
@@ -280,12 +275,11 @@ class SafetyFilter:
         # dropping such a pair changes nothing). This radius covers that for every pair.
         closing = self._inflate(np.asarray(2 * speed.max() * cfg.dt_s + cfg.dt_s**2 * a_norm.max()))
         radius = 2 * rad.max() + cfg.pair_margin_m + float(closing) / self._kappa
-        tree = cKDTree(pos)
         if cfg.max_neighbours is None:
-            pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.int64)
+            pairs = close_pairs(pos, radius)
         else:
             k = min(cfg.max_neighbours + 1, n)
-            dist, idx = tree.query(pos, k=k, distance_upper_bound=radius)
+            dist, idx = cKDTree(pos).query(pos, k=k, distance_upper_bound=radius)
             ii = np.repeat(np.arange(n), k)
             jj = idx.ravel()
             keep = (jj < n) & (jj != ii)
@@ -313,10 +307,7 @@ class SafetyFilter:
                                                + obs_step.max()))
             size = (obs.radius_m + obs.margin_m).max() + rad.max()
             # Horizontal distance never exceeds the 3-D distance to a cylinder: the tree stays conservative.
-            hits = cKDTree(obs.pos_m[:, :2]).query_ball_point(pos[:, :2], size + float(closing) / self._kappa)
-            counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=n)
-            a = np.repeat(np.arange(n), counts)
-            o = np.fromiter((x for h in hits for x in h), dtype=np.int64, count=int(counts.sum()))
+            a, o = ball_pairs(pos[:, :2], size + float(closing) / self._kappa, obs.pos_m[:, :2])
         else:
             a, o = np.repeat(np.arange(n), obs.count), np.tile(np.arange(obs.count), n)
         if a.shape[0] == 0 or not cfg.prune:
@@ -394,14 +385,14 @@ class SafetyFilter:
         if sol is not None and sol.solved:
             u = np.clip(sol.x[: n * d].reshape(n, d), lo, hi)
             if poly is not None:
-                u[:, :2] = _clip_rows(u[:, :2], a_max[:, 0])
+                u[:, :2] = clip_norm(u[:, :2], a_max[:, 0])  # a solver-tolerance clean-up
             slack = np.maximum(sol.x[n * d:], 0.0) * 0.5 * dt**2
             status, fallback = "solved", False
         else:
             # Brake: head for zero velocity as hard as a_max allows.
             u = np.clip(-vel / dt, -a_max, a_max)
             if poly is not None:
-                u[:, :2] = _clip_rows(-vel[:, :2] / dt, a_max[:, 0])
+                u[:, :2] = clip_norm(-vel[:, :2] / dt, a_max[:, 0])
             slack = np.full(rows.count, np.nan)
             status = f"brake_fallback (osqp: {sol.status if sol is not None else 'not run'})"
             fallback = True
@@ -435,11 +426,7 @@ class SafetyFilter:
         stacked: first the acceleration k-gon, then the velocity one (n^T (v + u dt) <= face)."""
         cfg, dt = self.config, self.config.dt_s
         k = cfg.norm_polygon_sides
-        way = vel[:, :2] + dt * u_nom[:, :2]
-        heading = np.arctan2(way[:, 1], way[:, 0])
-        ang = heading[:, None] + (np.arange(k) + 0.5) * (2 * np.pi / k)
-        normals = np.stack([np.cos(ang), np.sin(ang)], axis=2)  # (N, k, 2)
-        face = np.cos(np.pi / k)
+        normals, face = inscribed_polygon(vel[:, :2] + dt * u_nom[:, :2], k)  # (N, k, 2)
         a_face = (a_max[:, 0] * face)[:, None]
         v_along = np.einsum("nkd,nd->nk", normals, vel[:, :2])
         # A UAV beyond the speed polygon may brake back at the rate the acceleration polygon allows.
