@@ -35,6 +35,7 @@ class FleetCommand(BaseModel):
     heading_deg: float = Field(0.0, ge=-360.0, le=360.0)
     speed_mps: float = Field(3.0, ge=0.0, le=12.0)
     duration_s: float = Field(30.0, gt=0.0, le=3600.0)
+    avoidance: Literal["filter", "mpc"] = Field("filter", description="formation: safety filter or DCBF-MPC")
 
 
 def _validation_message(exc: RequestValidationError) -> str:

@@ -50,7 +50,7 @@ async def fleet_command(svc: Service, action: str, sysids: Iterable[int], who: P
 
 async def start_formation(svc: Service, ids: list[int], shape: str = "wedge", spacing_m: float = 8.0,
                           heading_deg: float = 0.0, speed_mps: float = 3.0, duration_s: float = 30.0,
-                          altitude_m: float | None = None) -> dict[int, dict]:
+                          altitude_m: float | None = None, avoidance: str = "filter") -> dict[int, dict]:
     from gcs.cli import formation_for
 
     busy = svc.busy()
@@ -70,7 +70,8 @@ async def start_formation(svc: Service, ids: list[int], shape: str = "wedge", sp
     vel = speed_mps * np.array([math.cos(heading), math.sin(heading), 0.0])
     plan = FormationPlan(formation_for(shape, len(ids), spacing_m),
                          lambda t: Leader(start + vel * t, vel, heading),
-                         limits=Limits(along_track_min_mps=None, speed_max_mps=max(2 * speed_mps, 5.0)))
+                         limits=Limits(along_track_min_mps=None, speed_max_mps=max(2 * speed_mps, 5.0)),
+                         obstacles=svc.limits().obstacles, avoidance=avoidance)
     flight = FormationFlight(svc.gcs, ids, plan, frame, time_scale=svc.settings.time_scale)
 
     async def fly() -> None:

@@ -4,6 +4,7 @@
   uavcluster gcs command   arm|disarm|takeoff|land|rtl|hold --vehicles 1,2,3 [--alt 10]
   uavcluster gcs formation [--vehicles 5] [--shape table1|wedge|line|column|circle|grid] [--spacing 8]
                            [--speed 3] [--heading 0] [--alt 15] [--duration 60] [--time-scale 1]
+                           [--map obstacles.geojson] [--avoidance filter|mpc]
 
 `formation` takes off every selected vehicle that is on the ground, flies the formation along a
 straight reference (heading in degrees, clockwise from north) and brings the cluster home with a
@@ -23,7 +24,7 @@ import numpy as np
 from .control.consensus import Leader, Limits
 from .control.formation import Formation
 from .errors import GcsError
-from .formation_flight import FormationFlight, FormationPlan
+from .formation_flight import AVOIDANCE_MODES, FormationFlight, FormationPlan
 from .frames import FleetFrame
 from .ground_control import GroundControl
 from .obstacle_map import load_geojson
@@ -45,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=1.0, help="vehicle seconds per wall second (emulator --speedup)")
     p.add_argument("--rate", type=float, default=20.0, help="control loop rate [Hz]")
     p.add_argument("--no-land", action="store_true", help="leave the formation hovering in HOLD")
+    p.add_argument("--avoidance", choices=list(AVOIDANCE_MODES), default="filter",
+                   help="filter: the consensus law through the D-CBF safety filter; mpc: the event-triggered "
+                        "DCBF-MPC plans each UAV, the filter guarding it")
     p.add_argument("--map", help="GeoJSON obstacle map (Points with radius_m, Polygons) for the safety filter")
     p.add_argument("--tlog", help="record all MAVLink traffic to this .tlog file")
     p.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for the vehicles")
@@ -96,7 +100,7 @@ async def _formation(gcs: GroundControl, args: argparse.Namespace) -> dict:
     limits = Limits(along_track_min_mps=None, speed_max_mps=max(2 * args.speed, 5.0))
     obstacles = load_geojson(args.map, frame) if args.map else None
     plan = FormationPlan(formation, lambda t: Leader(start + vel * t, vel, heading), limits=limits,
-                         rate_hz=args.rate, obstacles=obstacles)
+                         rate_hz=args.rate, obstacles=obstacles, avoidance=args.avoidance)
     flight = FormationFlight(gcs, ids, plan, frame, time_scale=args.time_scale)
     stats = await flight.run(args.duration)
     pos, _, _ = flight.measured()

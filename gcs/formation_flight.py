@@ -29,6 +29,7 @@ from .control.tracking import TrackingIntegrator
 from .errors import GcsError
 from .frames import FleetFrame
 from .ground_control import GroundControl
+from .live_mpc import LiveMpc, MpcRecord
 
 M = mavlink
 STALE_S = 1.0
@@ -36,6 +37,7 @@ STALE_S = 1.0
 # fleet-wide failure: wait this long before giving the whole formation up.
 FLEET_SILENCE_S = 3.0
 WARMUP_S = 0.5  # setpoints stream this long before OFFBOARD is requested
+AVOIDANCE_MODES = ("filter", "mpc")
 BATCH_WINDOW = 0.5  # after the first sample of a cycle, wait at most this many periods for the rest
 ADSB_TIMEOUT_S = 10.0  # a track not heard from for this long (vehicle seconds) is no longer avoided
 INTRUDER_LOOKAHEAD_S = 5.0  # an intruder's vertical band stretches along its climb this far ahead
@@ -82,7 +84,10 @@ class LoopStats:
     min_separation_m: float = math.inf
     min_obstacle_clearance_m: float = math.inf
     filter_active_ticks: int = 0
-    fallbacks: int = 0
+    fallbacks: int = 0  # vehicle-ticks the MPC handed to the safety filter (a failed or late plan)
+    filter_brakes: int = 0  # ticks the safety filter's QP failed and every vehicle braked
+    uav_seconds: float = 0.0  # vehicle seconds flown, summed over the formation
+    mpc: MpcRecord | None = None
     dropped: list[int] = field(default_factory=list)
     late_telemetry: int = 0  # ticks that ran before every vehicle had reported
     wall_s: float = 0.0
@@ -97,7 +102,13 @@ class LoopStats:
                 "min_separation_m": _finite(self.min_separation_m),
                 "min_obstacle_clearance_m": _finite(self.min_obstacle_clearance_m),
                 "filter_active_ticks": self.filter_active_ticks, "fallbacks": self.fallbacks,
-                "dropped": self.dropped}
+                "filter_brakes": self.filter_brakes, "dropped": self.dropped,
+                "avoidance": "filter" if self.mpc is None else "mpc",
+                "solves_per_uav_s": (round(self.mpc.uav_solves / self.uav_seconds, 3)
+                                     if self.mpc is not None and self.uav_seconds else None),
+                "plan_age_ms_p99": p99(self.mpc.plan_age_ms) if self.mpc is not None else None,
+                "mpc_step_ms_p99": p99([x * 1e3 for x in self.mpc.solve_wall_s]) if self.mpc is not None else None,
+                "mpc_errors": self.mpc.errors if self.mpc is not None else None}
 
 
 @dataclass
@@ -109,6 +120,11 @@ class FormationPlan:
     rate_hz: float = 20.0
     vehicle_radius_m: float = 0.5
     safety: bool = True
+    # "filter": the consensus law through the D-CBF safety filter (eq 31-34). "mpc": the
+    # event-triggered DCBF-MPC (eq 35-38) plans each UAV along the law's chain, the filter still
+    # guarding every tick and flying any UAV whose plan failed or came late.
+    avoidance: str = "filter"
+    mpc_in_process: bool = False  # plan in the loop's thread (deterministic, but a slow solve holds the tick)
     obstacles: Obstacles | None = None  # static, fleet frame, 2-D
     intruder_radius_m: float = 1.5
     intruder_band_m: float = 10.0  # vertical half-height of an intruder's protected band
@@ -123,14 +139,19 @@ class FormationFlight:
             raise GcsError("the control loop needs at least 1 Hz")
         if len(sysids) != plan.formation.n:
             raise GcsError(f"{len(sysids)} vehicles for a formation of {plan.formation.n}")
+        if plan.avoidance not in AVOIDANCE_MODES:
+            raise GcsError(f"avoidance must be one of {AVOIDANCE_MODES}, got {plan.avoidance!r}")
+        if plan.avoidance == "mpc" and not plan.safety:
+            raise GcsError("avoidance 'mpc' needs the safety filter: it flies the UAVs whose plans fail")
         self.gcs = gcs
         self.sysids = list(sysids)
         self.plan = plan
         self.frame = frame or FleetFrame.at_home_of(gcs.vehicle(self.sysids[0]))
         self.time_scale = time_scale
-        self.stats = LoopStats()
+        self.stats = LoopStats(mpc=MpcRecord() if plan.avoidance == "mpc" else None)
         self._origins = np.array([self.frame.vehicle_origin(gcs.vehicle(s)) for s in self.sysids])
         self._active = np.ones(len(self.sysids), dtype=bool)
+        self.mpc: LiveMpc | None = None  # started by run(): planning lives as long as the flight
         self._build()
         self._stop = asyncio.Event()
 
@@ -235,6 +256,10 @@ class FormationFlight:
         period after the first of them (a straggler keeps its previous sample), and in
         any case 1.5 periods after the previous tick.
         """
+        if self.plan.avoidance == "mpc" and self.mpc is None:
+            # The planner process takes a second or two to import its solvers: not on the event loop.
+            self.mpc = await asyncio.to_thread(LiveMpc, len(self.sysids), self.plan.limits, self.stats.mpc,
+                                               self.plan.mpc_in_process)
         if engage:
             await self.engage()
         loop = asyncio.get_running_loop()
@@ -280,6 +305,9 @@ class FormationFlight:
                 last = tick_start
         finally:
             self.gcs.state.listeners.remove(on_message)
+            if self.mpc is not None:
+                self.mpc.close()
+                self.mpc = None
         self.stats.wall_s = loop.time() - start
         return self.stats
 
@@ -310,22 +338,8 @@ class FormationFlight:
         chain = self.controller.advance(chain, self.plan.reference, t_s, dt, substeps=max(1, round(dt / 0.02)))
         sp_pos, sp_vel, sp_acc = chain.pos_m + self.tracker.offset_m, chain.vel_mps.copy(), chain.acc_mps2.copy()
         obstacles = self.obstacles(p[:, 2])
-        if self.safety is not None:
-            res = self.safety.solve(p[:, :2], v[:, :2], chain.acc_mps2[:, :2], self.plan.vehicle_radius_m, obstacles)
-            self.stats.fallbacks += int(res.fallback)
-            changed = np.linalg.norm(res.u_mps2 - chain.acc_mps2[:, :2], axis=1) > 1e-3
-            if changed.any():
-                # The filter overrides the formation: command the safe acceleration from where the
-                # vehicle is, and restart its chain there so the formation resumes smoothly.
-                self.stats.filter_active_ticks += 1
-                u = res.u_mps2[changed]
-                h = 1.0 / self.plan.rate_hz * self.time_scale
-                sp_acc[changed, :2] = u
-                sp_vel[changed, :2] = v[changed, :2] + u * h
-                sp_pos[changed, :2] = p[changed, :2] + v[changed, :2] * h + 0.5 * u * h * h
-                chain.pos_m[changed, :2], chain.vel_mps[changed, :2] = sp_pos[changed, :2], sp_vel[changed, :2]
-                chain.acc_mps2[changed, :2] = u
-                self.tracker.offset_m[changed] = 0.0
+        self._avoid(t_s, idx, p, v, chain, obstacles, sp_pos, sp_vel, sp_acc)
+        self.stats.uav_seconds += len(idx) * dt
         heading = self.plan.reference(t_s).heading_rad
         self._send(idx, sp_pos, sp_vel, sp_acc, heading)
         sent = self.gcs.now()
@@ -340,3 +354,42 @@ class FormationFlight:
                          - obstacles.radius_m)
             self.stats.min_obstacle_clearance_m = min(self.stats.min_obstacle_clearance_m, float(clearance.min()))
         return chain
+
+    def _avoid(self, t_s: float, idx: np.ndarray, p: np.ndarray, v: np.ndarray, chain: ReferenceState,
+               obstacles: Obstacles | None, sp_pos: np.ndarray, sp_vel: np.ndarray, sp_acc: np.ndarray) -> None:
+        """Make this tick's setpoints (updated in place) safe: the MPC's plans where it has them,
+        the safety filter for every other vehicle."""
+        nominal = chain.acc_mps2[:, :2]
+        filtered = np.ones(len(idx), dtype=bool)  # the vehicles the filter flies
+        if self.mpc is not None:
+            # The planner keeps every vehicle of the formation; dropped ones are left out as inactive.
+            full = [np.zeros((len(self.sysids), 2)) for _ in range(4)]
+            for arr, part in zip(full, (p, v, chain.pos_m, chain.vel_mps), strict=True):
+                arr[idx] = part[:, :2]
+            step = self.mpc.tick(t_s, *full, self.plan.vehicle_radius_m, obstacles, self._active)
+            on = step.planned[idx]
+            sp_pos[on, :2], sp_vel[on, :2], sp_acc[on, :2] = (step.pos_m[idx][on], step.vel_mps[idx][on],
+                                                              step.acc_mps2[idx][on])
+            # A planned vehicle keeps its plan whatever the filter would make of it (the plan's own
+            # D-CBF rows look a horizon ahead; the filter's one step would only trim it), but it
+            # takes part in the filter's problem so the vehicles the filter flies keep clear of it.
+            nominal = np.where(on[:, None], step.acc_mps2[idx], nominal)
+            filtered = ~on
+            self.stats.fallbacks += int(filtered.sum())
+        if self.safety is None or not filtered.any():
+            return
+        res = self.safety.solve(p[:, :2], v[:, :2], nominal, self.plan.vehicle_radius_m, obstacles)
+        self.stats.filter_brakes += int(res.fallback)
+        changed = filtered & (np.linalg.norm(res.u_mps2 - nominal, axis=1) > 1e-3)
+        if changed.any():
+            # The filter overrides the formation: command the safe acceleration from where the
+            # vehicle is, and restart its chain there so the formation resumes smoothly.
+            self.stats.filter_active_ticks += 1
+            u = res.u_mps2[changed]
+            h = 1.0 / self.plan.rate_hz * self.time_scale
+            sp_acc[changed, :2] = u
+            sp_vel[changed, :2] = v[changed, :2] + u * h
+            sp_pos[changed, :2] = p[changed, :2] + v[changed, :2] * h + 0.5 * u * h * h
+            chain.pos_m[changed, :2], chain.vel_mps[changed, :2] = sp_pos[changed, :2], sp_vel[changed, :2]
+            chain.acc_mps2[changed, :2] = u
+            self.tracker.offset_m[changed] = 0.0

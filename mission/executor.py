@@ -360,7 +360,8 @@ class MissionExecutor:
         # 1.5 m radius per UAV: the safety filter keeps at least ~3 m between airframes.
         self._flight = FormationFlight(self.gcs, ids, FormationPlan(formation, reference, limits=limits,
                                                                     obstacles=self.obstacles,
-                                                                    vehicle_radius_m=PATROL_RADIUS_M),
+                                                                    vehicle_radius_m=PATROL_RADIUS_M,
+                                                                    avoidance=extra.get("avoidance", "filter")),
                                        self.frame, time_scale=self.time_scale)
         duration_s = (join_s + (total_m - done_m) / speed + 5.0) / self.time_scale
 

@@ -285,7 +285,8 @@ def _plan(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: Fleet
                                     strict=True)]
     return MissionPlan("patrol", origin, legs, route_ne=route.tolist(),
                        extra={"formation": spec.formation, "spacing_m": spec.spacing_m, "laps": spec.laps,
-                              "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords}), starts
+                              "sensor_radius_m": spec.sensor_radius_m, "area_ne": area_coords,
+                              "avoidance": spec.avoidance}), starts
 
 
 def formation_paths(route: np.ndarray, shape: str, n: int, spacing_m: float) -> list[np.ndarray]:

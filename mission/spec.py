@@ -40,6 +40,10 @@ class PatrolSpec(MissionBase):
     formation: Literal["line", "wedge", "column", "circle", "grid"] = "wedge"
     spacing_m: float = Field(8.0, ge=3.0, le=50.0, description="distance between formation slots")
     sensor_radius_m: float = Field(25.0, gt=0, le=200.0, description="camera footprint radius for coverage")
+    avoidance: Literal["filter", "mpc"] = Field(
+        "filter", description="filter: the formation law through the D-CBF safety filter; mpc: the "
+                              "event-triggered DCBF-MPC plans each UAV around the map, the intruders and each "
+                              "other, the filter guarding")
 
     @model_validator(mode="after")
     def _area_or_route(self):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import time
@@ -14,7 +15,8 @@ from gcs import formation_flight
 from gcs.control.barrier import Obstacles
 from gcs.control.consensus import Leader, Limits
 from gcs.control.formation import Formation
-from gcs.formation_flight import FormationFlight, FormationPlan
+from gcs.control.mpc import EventTriggeredMpc
+from gcs.formation_flight import FormationFlight, FormationPlan, LoopStats
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from tests.sitl import run_sim
@@ -124,7 +126,7 @@ def test_five_vehicles_fly_the_table1_formation_and_land(tmp_path):
             pos, _, _ = flight.measured()
             slots = flight.controller.slots(plan.reference(12.0 * SPEEDUP))
             assert_formation_held(pos, slots, 3.0, lost.seconds(), SIH_SHAPE_TOL_M)  # along the moving reference
-            assert stats.min_separation_m > 2.0 and stats.fallbacks == 0
+            assert stats.min_separation_m > 2.0 and stats.filter_brakes == 0
             assert all(v.mode == "OFFBOARD" for v in gcs.vehicles())
             await flight.disengage()
             await land_all(gcs, ids)
@@ -139,9 +141,12 @@ def test_five_vehicles_fly_the_table1_formation_and_land(tmp_path):
     assert stats.ticks > 100
 
 
-def test_formation_avoids_an_obstacle_and_an_intruder_without_collision(tmp_path):
-    field = [(45.0, 4.0, 3.0), (60.0, -12.0, 2.0), (30.0, 25.0, 2.5)]
-    world = {"obstacles": [{"north_m": n, "east_m": e, "radius_m": r, "height_m": 60.0} for n, e, r in field],
+FIELD = [(45.0, 4.0, 3.0), (60.0, -12.0, 2.0), (30.0, 25.0, 2.5)]  # north, east, radius of each cylinder
+
+
+def fly_the_field(tmp_path, avoidance: str, **plan_kw) -> LoopStats:
+    """The Table 1 formation at 3 m/s through three cylinders while an intruder crosses at 4 m/s."""
+    world = {"obstacles": [{"north_m": n, "east_m": e, "radius_m": r, "height_m": 60.0} for n, e, r in FIELD],
              "intruders": [{"id": 1, "callsign": "INTR1", "radius_m": 1.0, "speed_mps": 4.0, "loop": False,
                             "waypoints": [[70.0, -40.0, ALT_M], [70.0, 60.0, ALT_M]]}]}
     path = tmp_path / "world.json"
@@ -153,9 +158,10 @@ def test_formation_avoids_an_obstacle_and_an_intruder_without_collision(tmp_path
             ids = await airborne_fleet(gcs, sim.gcs_port, 5)
             frame = FleetFrame.at_home_of(gcs.vehicle(1))
             # The known map, in the fleet frame (the world's origin is vehicle 1's home here).
-            obstacles = Obstacles(np.array([[n, e] for n, e, _ in field]), np.array([r for *_, r in field]),
+            obstacles = Obstacles(np.array([[n, e] for n, e, _ in FIELD]), np.array([r for *_, r in FIELD]),
                                   margin_m=1.0)
-            plan = table1_plan(frame, gcs, ids, 3.0, obstacles=obstacles, intruder_radius_m=2.0)
+            plan = table1_plan(frame, gcs, ids, 3.0, obstacles=obstacles, intruder_radius_m=2.0,
+                               avoidance=avoidance, **plan_kw)
             flight = FormationFlight(gcs, ids, plan, frame, time_scale=SPEEDUP)
             stats = await flight.run(11.0)
             await flight.disengage()
@@ -168,9 +174,44 @@ def test_formation_avoids_an_obstacle_and_an_intruder_without_collision(tmp_path
         stats = asyncio.run(asyncio.wait_for(scenario(sim), 240))
         log = sim.log()
     assert "CRASH" not in log, log  # the emulator's own collision detector stayed silent
-    assert stats.filter_active_ticks > 0, stats.summary()  # the safety filter did something
+    # Mapped cylinders keep their 1 m margin plus the 0.5 m vehicle radius; 0.3 m is what is left
+    # for tracking error on the SIH airframe.
     assert stats.min_obstacle_clearance_m > 0.3, stats.summary()
     assert stats.min_separation_m > 1.0, stats.summary()
+    return stats
+
+
+def test_formation_avoids_an_obstacle_and_an_intruder_with_the_filter(tmp_path):
+    stats = fly_the_field(tmp_path, "filter")
+    assert stats.filter_active_ticks > 0, stats.summary()  # the safety filter did something
+    assert stats.mpc is None and stats.fallbacks == 0
+
+
+def test_formation_avoids_an_obstacle_and_an_intruder_with_the_mpc(tmp_path):
+    stats = fly_the_field(tmp_path, "mpc")
+    summary = stats.summary()
+    assert summary["avoidance"] == "mpc"
+    # The plans did the flying: every UAV got its first plan and re-solved since, and most
+    # vehicle-ticks flew a plan (the filter flies the first ticks, before the first plans arrive,
+    # and any tick whose plans the planner could not re-check in time).
+    assert stats.mpc.uav_solves > 5 and summary["solves_per_uav_s"] > 0, summary
+    assert summary["plan_age_ms_p99"] is not None and stats.mpc.errors == 0
+    assert stats.fallbacks < 0.5 * 5 * stats.ticks, summary
+
+
+def test_a_vehicle_whose_mpc_fails_flies_the_filter_and_stays_safe(tmp_path, monkeypatch):
+    real_step = EventTriggeredMpc.step
+
+    def vehicle_one_fails(self, *args, **kwargs):
+        step = real_step(self, *args, **kwargs)
+        failed = step.fallback.copy()
+        failed[0] = True
+        return dataclasses.replace(step, fallback=failed)
+
+    monkeypatch.setattr(EventTriggeredMpc, "step", vehicle_one_fails)
+    stats = fly_the_field(tmp_path, "mpc", mpc_in_process=True)  # in this process, so the patch applies
+    # Vehicle 1 flew the filter on every tick (the others flew their plans, so more only from late solves).
+    assert stats.fallbacks >= stats.ticks and stats.mpc.uav_solves > 0, stats.summary()
 
 
 def test_a_dropped_link_triggers_that_vehicles_failsafe_while_the_rest_keep_formation(tmp_path):

@@ -25,6 +25,8 @@ class ControlStep:
     results: tuple[MpcResult, ...]  # MPC solves of this step (one per priority wave)
     ref_pos_m: FloatArray | None = None  # (n, d) plan state the input starts from (a setpoint to track)
     ref_vel_mps: FloatArray | None = None
+    fallback: BoolArray | None = None  # (n,) active UAVs without an optimised plan: braking this step
+    u_ahead_mps2: FloatArray | None = None  # (n, H, d) the plan's inputs from this step on, 0 past its end
 
 
 class EventTriggeredMpc:
@@ -232,6 +234,9 @@ class EventTriggeredMpc:
             todo[wave] = False
         u = np.zeros((n, d))
         ref_p, ref_v = pos.copy(), vel.copy()
+        braking = on & (~self._has_plan | (self._offset < 0))
+        ahead = self._shifted_u(np.arange(n), d)
+        ahead[~on] = 0.0
         has = np.flatnonzero(self._has_plan & on)
         if has.size:
             assert self._plan_u is not None and self._plan_pos is not None and self._plan_vel is not None
@@ -242,4 +247,4 @@ class EventTriggeredMpc:
             self._offset[has] = np.where(self._offset[has] >= 0, self._offset[has] + 1, self._offset[has])
         self._u_last = u
         self.steps += 1
-        return ControlStep(u, fired, reasons, tuple(results), ref_p, ref_v)
+        return ControlStep(u, fired, reasons, tuple(results), ref_p, ref_v, braking, ahead)
