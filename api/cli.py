@@ -21,6 +21,7 @@ BENCHMARKS = {
     "plant": ("bench.bench_plant", "batch plant frame cost, numpy against the numba kernel"),
     "api": ("bench.bench_api", "reads and mission submissions against the running stack"),
     "fidelity": ("bench.bench_fidelity", "emulator against PX4 SIH: takeoff, offboard step, RTL figures"),
+    "qp": ("bench.bench_qp", "QP backends (OSQP, DAQP, PIQP) on QPs recorded from the campaign's MPC"),
 }
 
 

@@ -109,6 +109,7 @@ from autopilot_sim.batch_plant import BatchPlant
 from gcs.control.barrier import Obstacles
 from gcs.control.geometry import clip_norm
 from gcs.control.mpc import EventTrigger, EventTriggeredMpc, MpcConfig
+from gcs.control.mpc_solver import QpObserver
 from gcs.control.safety import SafetyConfig, SafetyFilter
 
 METHODS = ("dcbf_mpc_event", "dcbf_mpc_time", "cbf_qp", "orca", "apf", "none")
@@ -567,13 +568,14 @@ class CbfQpMethod(NoneMethod):
 
 
 class MpcMethod(NoneMethod):
-    def __init__(self, uav: dict, rounds: int, always: bool = False, **_: Any) -> None:
+    def __init__(self, uav: dict, rounds: int, always: bool = False, qp_observer: QpObserver | None = None,
+                 **_: Any) -> None:
         super().__init__(uav)
         self.rounds = rounds
         self.config = mpc_config(uav)
         trig = EventTrigger(dt_s=DT_S, pair_margin_m=CTRL_MARGIN_M, min_remaining_steps=self.config.horizon // 2,
                             pos_tol_m=0.5, vel_tol_mps=1.0, always=always)
-        self.ctl = EventTriggeredMpc(self.config, rounds * N_UAV, trig)
+        self.ctl = EventTriggeredMpc(self.config, rounds * N_UAV, trig, observer=qp_observer)
 
     @property
     def solves(self) -> int:
@@ -662,9 +664,12 @@ class OrcaMethod(NoneMethod):
         return Command("vel", w.pos, v_new, np.zeros_like(w.pos))
 
 
-def make_method(name: str, uav: dict, rounds: int, scene: Scene, arena: dict | None = None) -> Any:
+def make_method(name: str, uav: dict, rounds: int, scene: Scene, arena: dict | None = None,
+                qp_observer: QpObserver | None = None) -> Any:
+    """qp_observer: sees every QP the MPC methods solve (bench qp records its corpus so)."""
     n_views = 3 if (arena or ARENA).get("moving_walls", "bounce") == "bounce" else 1
-    kw = {"uav": uav, "rounds": rounds, "static": scene.static, "moving_r": np.tile(scene.moving[:, 4], n_views)}
+    kw = {"uav": uav, "rounds": rounds, "static": scene.static, "moving_r": np.tile(scene.moving[:, 4], n_views),
+          "qp_observer": qp_observer}
     factories: dict[str, Callable[..., Any]] = {
         "dcbf_mpc_event": lambda **k: MpcMethod(always=False, **k),
         "dcbf_mpc_time": lambda **k: MpcMethod(always=True, **k),
@@ -673,7 +678,8 @@ def make_method(name: str, uav: dict, rounds: int, scene: Scene, arena: dict | N
 
 
 # -- one scene: every method, every round, one plant ------------------------------------------------------
-def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float]) -> dict:
+def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float],
+                   qp_observer: QpObserver | None = None) -> dict:
     arena, uav, scene_json, dt, limit, methods, physics_hz = job
     scene = campaign_from_json({"arena": arena, "uav": uav, "dt_s": dt, "time_limit_s": limit,
                                 "scenes": [scene_json]}).scenes[0]
@@ -686,7 +692,7 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float])
     round_of = np.repeat(np.arange(rounds), N_UAV)
     uav_index = np.tile(np.arange(N_UAV), rounds)
     guide = GuideField(scene.static, scene.goals, arena, r_uav)
-    ctrls = [make_method(m, uav, rounds, scene, arena) for m in methods]
+    ctrls = [make_method(m, uav, rounds, scene, arena, qp_observer) for m in methods]
     alt = -arena.get("altitude_m", ARENA["altitude_m"])
     total = n_m * per
     plant = BatchPlant(total, physics_hz=physics_hz, frame_hz=FRAME_HZ)

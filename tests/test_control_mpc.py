@@ -43,7 +43,7 @@ def test_osqp_matches_scipy_on_the_mpc_qp() -> None:
     cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=1, slots=3,
                     osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 200000, "polishing": True})
     seen: list[tuple[QpProblem, QpResult]] = []
-    mpc = DcbfMpc(cfg, observer=lambda prob, ans, uavs: seen.append((prob, ans)))
+    mpc = DcbfMpc(cfg, observer=lambda prob, warm, ans, uavs: seen.append((prob, ans)))
     traffic = Traffic(np.array([[[6.0, -2.0 + 0.8 * k] for k in range(6)]]), np.array([0.4]), np.array([-1]))
     res = mpc.solve(np.array([[3.0, 0.0]]), np.array([[2.0, 0.0]]), np.array([[20.0, 0.0]]), 0.4,
                     obstacles=OBSTACLE, traffic=traffic)
@@ -288,3 +288,21 @@ def test_replan_starts_from_the_plan_state_only_when_continuous(continuous: bool
     out = ctl.step(far, planned_vel[None], goal, 0.4)
     assert "state_deviation" in out.reasons[0]
     assert np.allclose(out.results[0].pos_m[0, 0], far[0], atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["daqp", "piqp"])
+def test_every_qp_backend_plans_the_same_as_tight_osqp(backend: str) -> None:
+    pos = np.array([[0.0, 0.0], [0.0, 5.0], [3.0, -6.0]])
+    vel = np.array([[1.0, 0.0], [0.5, -0.5], [0.0, 1.0]])
+    goal = np.array([[20.0, 0.0], [20.0, 6.0], [18.0, -4.0]])
+    plans = []
+    for name in ("osqp", backend):
+        cfg = MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, qp_backend=name,
+                        osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 100000, "polishing": True},
+                        qp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8} if name == "piqp" else {})
+        res = DcbfMpc(cfg).solve(pos, vel, goal, 0.4, obstacles=OBSTACLE)
+        assert res.success, res.status
+        plans.append(res.u_mps2)
+    assert np.allclose(plans[0], plans[1], atol=1e-3)
+    with pytest.raises(ControlError):
+        MpcConfig(qp_backend="quadprog")

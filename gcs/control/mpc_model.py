@@ -12,6 +12,7 @@ import numpy as np
 from .barrier import FloatArray, IntArray, Obstacles
 from .errors import ControlError
 from .geometry import clip_norm
+from .qp import BACKENDS
 from .safety import BoolArray
 
 
@@ -42,7 +43,9 @@ class MpcConfig:
     sqp_tol_m: float = 0.3
     retry_slack_m: float | None = 0.01  # plans needing more slack are re-tried from other guesses
     per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block
-    osqp_settings: Mapping[str, Any] = field(default_factory=dict)
+    qp_backend: str = "osqp"  # gcs.control.qp backend: osqp, daqp or piqp (see bench qp)
+    osqp_settings: Mapping[str, Any] = field(default_factory=dict)  # on top of mpc_solver's, for osqp
+    qp_settings: Mapping[str, Any] = field(default_factory=dict)  # likewise, for the other backends
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and np.isfinite(self.dt_s)) or self.horizon < 1:
@@ -59,6 +62,12 @@ class MpcConfig:
             raise ControlError("need sqp_iterations >= 1, slots >= 1 and polygon_sides >= 4")
         if self.cruise_speed_mps is not None and not self.cruise_speed_mps > 0:
             raise ControlError("cruise_speed_mps must be > 0")
+        if self.qp_backend not in BACKENDS:
+            raise ControlError(f"qp_backend must be one of {', '.join(BACKENDS)}, got {self.qp_backend!r}")
+
+    @property
+    def backend_settings(self) -> Mapping[str, Any]:
+        return self.osqp_settings if self.qp_backend == "osqp" else self.qp_settings
 
     def limits(self, d: int) -> tuple[FloatArray, FloatArray]:
         """(d,) acceleration and speed limits: entries 0-1 are the horizontal norm limit (their

@@ -49,8 +49,8 @@ class DcbfMpc:
     def __init__(self, config: MpcConfig, observer: QpObserver | None = None) -> None:
         self.config = config
         self._layouts: dict[int, QpLayout] = {}
-        self._qp = MpcQpSolver(lambda lay: cost_matrix(config, lay), config.osqp_settings, config.per_uav_solves,
-                               observer)
+        self._qp = MpcQpSolver(lambda lay: cost_matrix(config, lay), config.qp_backend, config.backend_settings,
+                               config.per_uav_solves, observer)
         self.solve_count = 0  # calls of solve()
         self._obs_cache: tuple[Obstacles, tuple[float, float, float], list[Obstacles]] | None = None
         self.retries = 0  # UAV plans re-tried from other guesses because they needed slack
@@ -139,7 +139,7 @@ class DcbfMpc:
         status = "solved" if statuses <= {"solved"} else "solved (" + ", ".join(sorted(statuses)) + ")"
         if out.fallback.any():
             status = (f"brake_fallback for {np.flatnonzero(out.fallback).tolist()} "
-                      f"(osqp: {', '.join(sorted(statuses))})")
+                      f"({cfg.qp_backend}: {', '.join(sorted(statuses))})")
         return MpcResult(success=not out.fallback.any(), status=status, iterations=out.iterations,
                          solve_time_s=out.solve_time_s, sqp_iterations=out.qp_solves, fallback=out.fallback,
                          pos_m=p_fin, vel_mps=v_fin, u_mps2=out.u, theta=out.theta, omega_min=out.omega_min,

@@ -1,5 +1,6 @@
-"""The DCBF-MPC's QP solves: OSQP solvers kept per (dimension, batch bucket), set up once and
-afterwards only updated and warm-started (every UAV's pattern is the same, see mpc_layout)."""
+"""The DCBF-MPC's QP solves through gcs.control.qp: one persistent solver per (dimension, batch
+bucket), set up once and afterwards only given new values and warm starts (every UAV's pattern
+is the same, see mpc_layout)."""
 
 from __future__ import annotations
 
@@ -8,29 +9,34 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from .barrier import FloatArray
 from .mpc_layout import QpLayout, bucket
-from .qp import QpProblem, QpResult
+from .qp import QpProblem, QpResult, QpSolver, make_solver
 from .safety import BoolArray
 
-MPC_OSQP: dict[str, Any] = {
-    "verbose": False,
-    "eps_abs": 1e-3,
-    "eps_rel": 1e-3,
-    "polishing": False,
-    "max_iter": 1000,
-    "warm_starting": True,
-    "adaptive_rho": True,
-    "check_termination": 5,
+# Each backend's settings for the MPC (MpcConfig.qp_settings / osqp_settings go on top).
+MPC_QP_SETTINGS: dict[str, dict[str, Any]] = {
+    "osqp": {
+        "verbose": False,
+        "eps_abs": 1e-3,
+        "eps_rel": 1e-3,
+        "polishing": False,
+        "max_iter": 1000,
+        "warm_starting": True,
+        "adaptive_rho": True,
+        "check_termination": 5,
+    },
+    "daqp": {},
+    "piqp": {"eps_abs": 1e-5, "eps_rel": 1e-6},
 }
 # An unconverged iterate is still used when its own rows hold to this (m, m/s; per UAV block).
 _LOOSE_VIOLATION = 0.05
 
-# Called with every QP solved and its answer, and how many UAVs it plans (a block holds padding).
-QpObserver = Callable[[QpProblem, QpResult, int], None]
+# Called with every QP solved, the warm start it was given (x0, y0), its answer, and how many
+# UAVs it plans (a block holds padding).
+QpObserver = Callable[[QpProblem, tuple[FloatArray, FloatArray], QpResult, int], None]
 
 
 @dataclass(frozen=True)
@@ -48,17 +54,18 @@ class MpcQpSolver:
     (per_uav) one small QP after another on ONE persistent solver, so an easy UAV stops after its
     own few iterations instead of running as long as the hardest one of a block."""
 
-    def __init__(self, cost: Callable[[QpLayout], sp.csc_matrix], settings: Mapping[str, Any],
+    def __init__(self, cost: Callable[[QpLayout], sp.csc_matrix], backend: str, settings: Mapping[str, Any],
                  per_uav: bool, observer: QpObserver | None = None) -> None:
         self._cost = cost
-        self._settings = {**MPC_OSQP, **dict(settings)}
+        self._backend = backend
+        self._settings = {**MPC_QP_SETTINGS.get(backend, {}), **dict(settings)}
         self._per_uav = per_uav
         self.observer = observer
-        self._solvers: dict[tuple[int, int], osqp.OSQP] = {}
+        self._solvers: dict[tuple[int, int], QpSolver] = {}
         self._p_cache: dict[tuple[int, int], sp.csc_matrix] = {}
         self._a_blocks: dict[tuple[int, int], sp.csc_matrix] = {}
-        self.qp_count = 0  # OSQP solves
-        self.setup_count = 0  # OSQP setups (one per batch bucket and dimension)
+        self.qp_count = 0  # QP solves
+        self.setup_count = 0  # solvers made (one per batch bucket and dimension)
 
     def solve(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
               x0: FloatArray, y0: FloatArray) -> BatchAnswer:
@@ -71,12 +78,10 @@ class MpcQpSolver:
         if pad:
             q, lo, hi, a_vals, x0, y0 = (np.concatenate([v, np.repeat(v[:1], pad, 0)])
                                          for v in (q, lo, hi, a_vals, x0, y0))
-        res, a_now = self._run(lay, nb, q, lo, hi, a_vals, x0, y0, n)
-        x = np.asarray(res.x, dtype=float).reshape(nb, lay.nv) if res.x is not None else np.full((nb, lay.nv), np.nan)
-        y = np.asarray(res.y, dtype=float).reshape(nb, lay.m) if res.y is not None else np.zeros((nb, lay.m))
-        status = str(res.info.status)
-        ok = _usable(np.full(n, status), x[:n], a_now, nb, lay, lo[:n], hi[:n])
-        return BatchAnswer(ok, x[:n], y[:n], int(res.info.iter), float(res.info.run_time), status)
+        res, prob, solver = self._run(lay, nb, q, lo, hi, a_vals, x0, y0, n)
+        x, y = res.x.reshape(nb, lay.nv), res.y.reshape(nb, lay.m)
+        ok = _usable(solver, np.full(n, res.status), np.full(n, res.success), x[:n], prob.a, nb, lay, lo[:n], hi[:n])
+        return BatchAnswer(ok, x[:n], np.nan_to_num(y[:n]), res.iterations, res.solve_time_s, res.status)
 
     def _solve_each(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
                     x0: FloatArray, y0: FloatArray) -> BatchAnswer:
@@ -86,19 +91,20 @@ class MpcQpSolver:
         total_it, total_t = 0, 0.0
         ok = np.zeros(n, dtype=bool)
         for i in range(n):
-            res, a_now = self._run(lay, 1, q[i], lo[i], hi[i], a_vals[i], x0[i], y0[i], 1)
-            status[i] = str(res.info.status)
-            total_it += int(res.info.iter)
-            total_t += float(res.info.run_time)
-            if res.x is not None:
-                x[i], y[i] = res.x, res.y
-            ok[i] = _usable(status[i:i + 1], x[i:i + 1], a_now, 1, lay, lo[i:i + 1], hi[i:i + 1])[0]
-        summary = "solved" if np.all(status == "solved") else ", ".join(sorted(set(status.tolist())))
+            res, prob, solver = self._run(lay, 1, q[i], lo[i], hi[i], a_vals[i], x0[i], y0[i], 1)
+            status[i] = res.status
+            total_it += res.iterations
+            total_t += res.solve_time_s
+            x[i], y[i] = res.x, np.nan_to_num(res.y)
+            ok[i] = _usable(solver, status[i:i + 1], np.array([res.success]), x[i:i + 1], prob.a, 1, lay, lo[i:i + 1],
+                            hi[i:i + 1])[0]
+        words = set(status.tolist())
+        summary = "solved" if words == {"solved"} else ", ".join(sorted(words))
         return BatchAnswer(ok, x, y, total_it, total_t, summary)
 
     def _run(self, lay: QpLayout, nb: int, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
-             x0: FloatArray, y0: FloatArray, uavs: int) -> tuple[Any, sp.csc_matrix]:
-        """One warm-started OSQP solve of an nb-UAV block (its solver set up on first use only)."""
+             x0: FloatArray, y0: FloatArray, uavs: int) -> tuple[QpResult, QpProblem, QpSolver]:
+        """One warm-started solve of an nb-UAV block (its solver made on first use only)."""
         key = (lay.d, nb)
         solver = self._solvers.get(key)
         a_now = self._a_blocks.get(key)
@@ -106,37 +112,28 @@ class MpcQpSolver:
             a_now = self._a_blocks[key] = lay.block_a(nb)
         a_now.data = a_vals.ravel().copy()
         if solver is None:
-            p_mat = sp.triu(sp.block_diag([self._cost(lay)] * nb, format="csc"), format="csc")
-            solver = osqp.OSQP()
-            solver.setup(p_mat, q.ravel(), a_now, lo.ravel(), hi.ravel(), **self._settings)
-            self._solvers[key] = solver
-            self._p_cache[key] = p_mat
+            self._p_cache[key] = sp.triu(sp.block_diag([self._cost(lay)] * nb, format="csc"), format="csc")
+            solver = self._solvers[key] = make_solver(self._backend, self._settings)
             self.setup_count += 1
-        else:
-            solver.update(q=q.ravel(), l=lo.ravel(), u=hi.ravel(), Ax=a_vals.ravel())
-        solver.warm_start(x=x0.ravel(), y=y0.ravel())
-        res = solver.solve(raise_error=False)
+        prob = QpProblem(self._p_cache[key], q.ravel(), a_now, lo.ravel(), hi.ravel())
+        warm = (x0.ravel(), y0.ravel())
+        res = solver.solve(prob, *warm)
         self.qp_count += 1
         if self.observer is not None:
-            prob = QpProblem(self._p_cache[key], q.ravel().copy(), a_now.copy(), lo.ravel().copy(), hi.ravel().copy())
-            n_x, n_y = lay.nv * nb, lay.m * nb
-            self.observer(prob, QpResult(
-                success=str(res.info.status) == "solved", status=str(res.info.status), iterations=int(res.info.iter),
-                solve_time_s=float(res.info.run_time),
-                x=np.full(n_x, np.nan) if res.x is None else np.array(res.x, dtype=float),
-                y=np.full(n_y, np.nan) if res.y is None else np.array(res.y, dtype=float)), uavs)
-        return res, a_now
+            self.observer(QpProblem(prob.p, prob.q.copy(), prob.a.copy(), prob.l.copy(), prob.u.copy()),
+                          (warm[0].copy(), warm[1].copy()), res, uavs)
+        return res, prob, solver
 
 
-def _usable(status: Any, x: FloatArray, a_now: sp.csc_matrix, nb: int, lay: QpLayout, lo: FloatArray,
-            hi: FloatArray) -> BoolArray:
-    """Which UAVs' parts of a solution to use: solved, or an unconverged iterate whose own
-    rows nearly hold (checked per UAV block); the rest brake."""
+def _usable(solver: QpSolver, status: Any, success: BoolArray, x: FloatArray, a_now: sp.csc_matrix, nb: int,
+            lay: QpLayout, lo: FloatArray, hi: FloatArray) -> BoolArray:
+    """Which UAVs' parts of a solution to use: solved, or an unconverged iterate (of a status the
+    backend allows) whose own rows nearly hold (checked per UAV block); the rest brake."""
     status = np.asarray(status)
     n = x.shape[0]
-    ok = np.isin(status, ("solved", "solved inaccurate", "maximum iterations reached"))
-    ok &= np.all(np.isfinite(x), axis=1)
-    loose = ok & (status != "solved")
+    loose = ~success & np.isin(status, list(solver.loose_statuses))
+    ok = (success | loose) & np.all(np.isfinite(x), axis=1)
+    loose &= ok
     if loose.any():
         xx = np.zeros((nb, lay.nv))
         xx[:n] = np.nan_to_num(x)

@@ -1,0 +1,188 @@
+"""`uavcluster bench qp`: the QP backends of gcs.control.qp on QPs the campaign's own MPC solved.
+
+The corpus (bench/data/mpc_qp_corpus.npz) holds QPs of the event-triggered DCBF-MPC flying
+`bench avoidance` scenes (its per-UAV QPs: one sparsity pattern, so one persistent solver per
+backend, as in the MPC), with the warm start the MPC gave each. Regenerate it with
+    uavcluster bench qp --record bench/data/mpc_qp_corpus.npz --scenes 1 --rounds 2 --seed 5
+(every QP of the run is recorded, then --max-qps of them kept, evenly spaced over the run).
+
+Replay: every backend gets the QPs in recorded order on one persistent solver (set up on the
+first, then given new values), with the MPC's settings (bench_avoidance.mpc_config plus
+gcs.control.mpc_solver.MPC_QP_SETTINGS) and the recorded warm start. Per backend:
+  time_us_p50 / _p99 / _mean  wall time of the layer's solve() call (what the MPC pays, data
+                      conversion included), microseconds
+  iterations_p50 / _max / _mean
+  max_violation       largest violation of l <= A x <= u over the QPs
+  objective_gap_p50 / _max  |f(x) - f_ref| / max(1, |f_ref|), f_ref from the reference
+  success_rate        the backend's own "converged" (OSQP: solved; DAQP: optimal; PIQP: solved)
+Reference: PIQP at eps 1e-10 (abs and rel), cross-checked against OSQP at 1e-10 with polishing:
+`reference_disagreement_max` is their largest relative objective difference.
+Last line of stdout: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from gcs.control.qp import BACKENDS, QpProblem, QpResult, make_solver
+
+CORPUS = Path(__file__).parent / "data" / "mpc_qp_corpus.npz"
+REFERENCE = ("piqp", {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 500})
+CROSS_CHECK = ("osqp", {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200000,
+                        "warm_starting": False})
+
+
+class Corpus:
+    """QPs of one sparsity pattern: shared P and A pattern, per-QP values and warm starts."""
+
+    def __init__(self, data: Any) -> None:
+        self.p = sp.csc_matrix((data["p_data"], data["p_indices"], data["p_indptr"]), shape=tuple(data["p_shape"]))
+        self._a_pattern = (np.asarray(data["a_indices"]), np.asarray(data["a_indptr"]), tuple(data["a_shape"]))
+        self.a_data, self.q, self.l, self.u = data["a_data"], data["q"], data["l"], data["u"]
+        self.x0, self.y0 = data["x0"], data["y0"]
+        self.meta = json.loads(str(data["meta"]))
+
+    @classmethod
+    def load(cls, path: Path) -> Corpus:
+        with np.load(path) as data:
+            return cls({k: data[k] for k in data.files})
+
+    def __len__(self) -> int:
+        return int(self.q.shape[0])
+
+    def problems(self, limit: int | None = None) -> list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]]:
+        """(problem, warm start) in recorded order; all share P and A's index arrays (one pattern
+        to the solvers)."""
+        indices, indptr, shape = self._a_pattern
+        out = []
+        for k in range(len(self) if limit is None else min(limit, len(self))):
+            a = sp.csc_matrix((self.a_data[k], indices, indptr), shape=shape)
+            a.indices, a.indptr = indices, indptr  # keep the shared arrays (scipy may copy them)
+            out.append((QpProblem(self.p, self.q[k], a, self.l[k], self.u[k]), (self.x0[k], self.y0[k])))
+        return out
+
+
+def record(path: Path, scenes: int, rounds: int, seed: int, max_qps: int) -> dict:
+    """Flies the event-triggered MPC over generated scenes and writes the corpus."""
+    from bench import bench_avoidance as ba
+
+    seen: list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]] = []
+    pattern: list[Any] = []
+
+    def keep(prob: QpProblem, warm: tuple[np.ndarray, np.ndarray], _ans: QpResult, uavs: int) -> None:
+        key = (prob.n, prob.m, prob.a.nnz, prob.p.nnz)
+        if not pattern:
+            pattern.append(key)
+        if key == pattern[0]:
+            seen.append((prob, warm))
+
+    camp = ba.generate_campaign(scenes, rounds, seed)
+    for s in camp.scenes:
+        job = (camp.arena, camp.uav, s.to_json(), camp.dt_s, camp.time_limit_s, ["dcbf_mpc_event"], ba.PHYSICS_HZ)
+        ba.simulate_scene(job, qp_observer=keep)
+    if not seen:
+        raise SystemExit("bench qp: the run solved no QP to record")
+    pick = np.unique(np.linspace(0, len(seen) - 1, min(max_qps, len(seen))).round().astype(int))
+    first = seen[0][0]
+    meta = {"scenes": scenes, "rounds": rounds, "seed": seed, "recorded": len(seen), "kept": int(pick.size),
+            "n": first.n, "m": first.m, "mpc": "bench_avoidance.mpc_config, dcbf_mpc_event, per-UAV QPs"}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        path, p_data=first.p.data, p_indices=first.p.indices, p_indptr=first.p.indptr, p_shape=first.p.shape,
+        a_indices=first.a.indices, a_indptr=first.a.indptr, a_shape=first.a.shape,
+        a_data=np.stack([seen[k][0].a.data for k in pick]), q=np.stack([seen[k][0].q for k in pick]),
+        l=np.stack([seen[k][0].l for k in pick]), u=np.stack([seen[k][0].u for k in pick]),
+        x0=np.stack([seen[k][1][0] for k in pick]), y0=np.stack([seen[k][1][1] for k in pick]),
+        meta=json.dumps(meta))
+    return {**meta, "path": str(path), "bytes": path.stat().st_size}
+
+
+def mpc_settings(backend: str) -> dict[str, Any]:
+    """The settings the campaign's MPC solves with on this backend."""
+    from bench.bench_avoidance import UAV, mpc_config
+    from gcs.control.mpc_solver import MPC_QP_SETTINGS
+
+    cfg = mpc_config(UAV)
+    extra = cfg.osqp_settings if backend == "osqp" else cfg.qp_settings
+    return {**MPC_QP_SETTINGS.get(backend, {}), **dict(extra)}
+
+
+def reference(problems: list[tuple[QpProblem, Any]]) -> tuple[np.ndarray, float]:
+    """Each QP's high-accuracy objective, and the largest relative disagreement of the cross-check."""
+    ref_solver, check_solver = make_solver(*REFERENCE), make_solver(*CROSS_CHECK)
+    f_ref, worst = np.full(len(problems), np.nan), 0.0
+    for k, (prob, _) in enumerate(problems):
+        ref = ref_solver.solve(prob)
+        f_ref[k] = prob.objective(ref.x) if ref.success else np.nan
+        chk = check_solver.solve(prob)
+        if ref.success and chk.success:
+            worst = max(worst, abs(prob.objective(chk.x) - f_ref[k]) / max(1.0, abs(f_ref[k])))
+    return f_ref, worst
+
+
+def replay(backend: str, problems: list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]],
+           f_ref: np.ndarray) -> dict[str, Any]:
+    solver = make_solver(backend, mpc_settings(backend))
+    wall, its, viol, gap, ok = [], [], [], [], []
+    for k, (prob, (x0, y0)) in enumerate(problems):
+        t0 = time.perf_counter()
+        res = solver.solve(prob, x0, y0)
+        wall.append(time.perf_counter() - t0)
+        its.append(res.iterations)
+        ok.append(res.success)
+        finite = bool(np.all(np.isfinite(res.x)))
+        viol.append(prob.violation(res.x) if finite else np.inf)
+        if finite and np.isfinite(f_ref[k]):
+            gap.append(abs(prob.objective(res.x) - f_ref[k]) / max(1.0, abs(f_ref[k])))
+    w = np.array(wall) * 1e6
+    return {"qps": len(problems), "time_us_p50": round(float(np.percentile(w, 50)), 1),
+            "time_us_p99": round(float(np.percentile(w, 99)), 1), "time_us_mean": round(float(np.mean(w)), 1),
+            "iterations_p50": float(np.percentile(its, 50)), "iterations_max": int(np.max(its)),
+            "iterations_mean": round(float(np.mean(its)), 1),
+            "max_violation": float(f"{np.max(viol):.3g}"),
+            "objective_gap_p50": float(f"{np.percentile(gap, 50):.3g}") if gap else None,
+            "objective_gap_max": float(f"{np.max(gap):.3g}") if gap else None,
+            "success_rate": round(float(np.mean(ok)), 4)}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--corpus", default=str(CORPUS), help="the .npz corpus to replay")
+    p.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated subset of {','.join(BACKENDS)}")
+    p.add_argument("--limit", type=int, default=None, help="replay only the first N QPs")
+    p.add_argument("--record", help="instead: fly bench avoidance scenes and write a corpus to this path")
+    p.add_argument("--scenes", type=int, default=1, help="with --record")
+    p.add_argument("--rounds", type=int, default=2, help="with --record")
+    p.add_argument("--seed", type=int, default=5, help="with --record")
+    p.add_argument("--max-qps", type=int, default=300, help="with --record: QPs kept")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.record:
+        print(json.dumps(record(Path(args.record), args.scenes, args.rounds, args.seed, args.max_qps)))
+        return 0
+    backends = [b.strip() for b in str(args.backends).split(",") if b.strip()]
+    if not backends or any(b not in BACKENDS for b in backends):
+        print(f"bench qp: unknown backend in {backends}; choose from {','.join(BACKENDS)}")
+        return 2
+    corpus = Corpus.load(Path(args.corpus))
+    problems = corpus.problems(args.limit)
+    f_ref, disagreement = reference(problems)
+    report: dict[str, Any] = {"corpus": Path(args.corpus).name, "qps": len(problems), "n": corpus.meta["n"],
+                              "m": corpus.meta["m"], "reference": REFERENCE[0],
+                              "reference_disagreement_max": float(f"{disagreement:.3g}"),
+                              "backends": {b: replay(b, problems, f_ref) for b in backends}}
+    if not args.json:
+        for name, r in report["backends"].items():
+            print(f"{name:5s} p50 {r['time_us_p50']:8.1f} us  p99 {r['time_us_p99']:8.1f} us  "
+                  f"it {r['iterations_p50']:6.1f}  viol {r['max_violation']:.2e}  gap {r['objective_gap_max']}  "
+                  f"ok {r['success_rate']:.3f}")
+    print(json.dumps(report))
+    return 0
