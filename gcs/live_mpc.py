@@ -91,7 +91,7 @@ def plan_state_at(pos_m: np.ndarray, vel_mps: np.ndarray, u_mps2: np.ndarray, dt
     held dt_s each, exactly; past the horizon the last state coasts."""
     hor = u_mps2.shape[1]
     tau = min(max(tau_s, 0.0), hor * dt_s)
-    whole = min(int(tau // dt_s), hor)
+    whole = min(int(np.floor(tau / dt_s + 1e-9)), hor)  # a whole step is whole despite round-off
     p, v = pos_m.copy(), vel_mps.copy()
     for k in range(whole):
         p += v * dt_s + 0.5 * u_mps2[:, k] * dt_s * dt_s
@@ -99,7 +99,7 @@ def plan_state_at(pos_m: np.ndarray, vel_mps: np.ndarray, u_mps2: np.ndarray, dt
     if whole >= hor:
         return p, v, np.zeros_like(p)
     u = u_mps2[:, whole]
-    r = tau - whole * dt_s
+    r = max(tau - whole * dt_s, 0.0)
     return p + v * r + 0.5 * u * r * r, v + u * r, u.copy()
 
 

@@ -144,7 +144,7 @@ def evaluate_patrol(plan: MissionPlan, spec: Mapping, samples: Samples) -> Evalu
     area = Polygon(coords) if len(coords) >= 4 else None
     res = patrol_eval.evaluate_patrol(tracks, area, float(spec.get("sensor_radius_m", 25.0)), intruders)
     result = {"type": "patrol", "laps": plan.extra.get("laps"), "formation": plan.extra.get("formation"),
-              **res.to_dict()}
+              "avoidance": plan.extra.get("avoidance", "filter"), **res.to_dict()}
     frame = plan.frame
     artifacts = {"result.geojson": (GEOJSON, json.dumps(render.tracks_geojson(tracks, frame)).encode()),
                  "map.png": (PNG, render.patrol_png(tracks, area))}

@@ -141,11 +141,12 @@ def test_patrol_in_formation(stack):
     c = stack.client(stack.commander)
     route = {"type": "LineString", "coordinates": [stack.lonlat(-20, 10), stack.lonlat(-20, 90)]}
     r = c.post("/missions", json={"type": "patrol", "vehicles": 3, "route": route, "laps": 1, "altitude_m": 15,
-                                  "speed_mps": 5, "formation": "line", "spacing_m": 8})
+                                  "speed_mps": 5, "formation": "line", "spacing_m": 8, "avoidance": "mpc"})
     assert r.status_code == 201, r.text
     m = stack.wait_mission(c, r.json()["id"], ("done", "failed"), 300)
     assert m["status"] == "done", m["message"]
     res = c.get(f"/missions/{m['id']}/result").json()
+    assert res["avoidance"] == "mpc"  # the formation flew the DCBF-MPC (the filter path: test_gcs_formation_sitl)
     assert res["min_separation_m"] > 2.0, res
     assert png_ok(c.get(f"/missions/{m['id']}/result/map.png").content)
     assert geojson_ok(c.get(f"/missions/{m['id']}/result.geojson").json())

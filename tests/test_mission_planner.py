@@ -206,3 +206,8 @@ def test_patrol_plan_gives_each_uav_its_slot_path():
     norths = sorted(round(float(p[0][0] - plan.route_ne[0][0])) for p in paths)
     assert norths[1] - norths[0] == 8 and norths[2] - norths[1] == 8
     assert qgc_plan(plan.legs[0], plan.frame)["mission"]["items"][2]["command"] == M.MAV_CMD_NAV_WAYPOINT
+    assert plan.extra["avoidance"] == "filter"
+    mpc = plan_mission(PatrolSpec(vehicles=3, route=route, avoidance="mpc"), view(), FRAME)
+    assert mpc.extra["avoidance"] == "mpc"
+    with pytest.raises(ValueError, match="avoidance"):
+        PatrolSpec(vehicles=3, route=route, avoidance="apf")
