@@ -18,7 +18,9 @@ acceleration setpoints streamed to the plant at its 50 Hz frame rate):
   none            the goal-seeking nominal law alone
 The acceleration methods stream p(t) = p0 + v0 t + u t^2/2, v(t) = v0 + u t, a = u over the step
 (p0, v0: the MPC plan's state, or the measured state for cbf_qp/apf/none); ORCA streams
-p(t) = p_measured + v_orca t with v = v_orca.
+p(t) = p_measured + v_orca t with v = v_orca. Every method's acceleration feed-forward also carries the
+plant's linear drag at the commanded velocity (drag / mass x v: feedback linearisation of the
+one force the double-integrator models leave out; PX4 SIH's 1 N/(m/s) on 1 kg is 5 m/s^2 at 5 m/s).
 
 Shared guidance and knowledge (the same for every method, so methods differ only in how they
 avoid): GuideField, a shortest-path field over the static map (Dijkstra, 0.5 m grid, cylinders
@@ -696,6 +698,7 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float],
     alt = -arena.get("altitude_m", ARENA["altitude_m"])
     total = n_m * per
     plant = BatchPlant(total, physics_hz=physics_hz, frame_hz=FRAME_HZ)
+    drag_per_s = plant.airframe.drag_linear_nspm / plant.airframe.mass_kg
     plant.start_airborne(np.column_stack([np.tile(start_xy, (n_m, 1)), np.full(total, alt)]))
     slot = np.arange(total)  # plant row -> vehicle id (method-major, then round, then UAV)
     active = np.ones(total, dtype=bool)
@@ -745,6 +748,12 @@ def simulate_scene(job: tuple[dict, dict, dict, float, float, list[str], float],
                 v = np.broadcast_to(cmd.ref_vel[:, None], p.shape)
             sp_pos[sl, :, :2], sp_vel[sl, :, :2] = p, v
         sp_pos[:, :, 2] = alt
+        # Feedback linearisation of the airframe's linear drag (known here: the bench owns its plant):
+        # each method's acceleration is what the vehicle should do, so the drag the plant will feel
+        # at the commanded velocity goes into the feed-forward. PX4's velocity integrator would
+        # otherwise have to learn it anew at every turn, a lag every method pays in tracking error.
+        # Velocity methods (ORCA) have no feed-forward of their own: theirs is the drag alone.
+        sp_acc[:, :, :2] = np.nan_to_num(sp_acc[:, :, :2]) + drag_per_s * sp_vel[:, :, :2]
         t0 = time.perf_counter()
         for f in range(frames):
             plant.set_targets(sp_pos[slot, f], sp_vel[slot, f], sp_acc[slot, f])
