@@ -95,10 +95,12 @@ not elapsed); the top-level wall_s is elapsed time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing as mp
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -106,6 +108,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from autopilot_sim.batch_plant import BatchPlant
 from gcs.control.barrier import Obstacles
@@ -928,11 +931,19 @@ def run(args: argparse.Namespace) -> int:
     BatchPlant(1, physics_hz=float(args.physics_hz), frame_hz=FRAME_HZ).run_frame()
     t0 = time.perf_counter()
     workers = max(1, min(int(args.workers), len(jobs)))
-    if workers == 1:
-        results = [simulate_scene(j) for j in jobs]
-    else:
-        with mp.get_context("fork").Pool(workers) as pool:
-            results = pool.map(simulate_scene, jobs, chunksize=1)
+    # Progress over rounds on stderr (drawn only on a terminal, disable=None), so stdout keeps
+    # the JSON as its last line.
+    bar = tqdm(total=sum(s.rounds for s in camp.scenes), desc="bench avoidance", unit="round", file=sys.stderr,
+               disable=None)
+    results = []
+    with bar, contextlib.ExitStack() as stack:
+        if workers == 1:
+            answers = map(simulate_scene, jobs)
+        else:
+            answers = stack.enter_context(mp.get_context("fork").Pool(workers)).imap(simulate_scene, jobs, chunksize=1)
+        for scene, result in zip(camp.scenes, answers, strict=True):
+            results.append(result)
+            bar.update(scene.rounds)
     wall = time.perf_counter() - t0
     summary = summarise(methods, results)
     report: dict[str, Any] = {"scenes": len(camp.scenes), "rounds": int(sum(s.rounds for s in camp.scenes)),
@@ -953,8 +964,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     parser = argparse.ArgumentParser(prog="bench_avoidance")
     add_arguments(parser)
     sys.exit(run(parser.parse_args(sys.argv[1:])))
