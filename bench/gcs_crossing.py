@@ -251,14 +251,16 @@ async def fly_crossing(gcs, ids: list[int], scene: CrossingScene, rate_hz: float
     finally:
         stopper.cancel()
     left_offboard = [s for s in ids if gcs.vehicle(s).mode != "OFFBOARD"]  # a failsafe took them
+    # The controller keeps the vehicles still in the formation (a silent one is dropped).
+    flying = np.array([s not in stats.dropped for s in ids])
     pos, _, _ = flight.measured()
     slots = flight.controller.slots(reference(reference.t_end_s))
-    err = np.linalg.norm(pos[:, :2] - slots[:, :2], axis=1)
+    err = np.linalg.norm(pos[flying, :2] - slots[:, :2], axis=1)
     await flight.disengage()
     summary = stats.summary()
     return {"vehicles": len(ids), "scene": "crossing", **summary,
-            "final_formation_error_m": round(float(err.max()), 3),
-            "crossed_fraction": round(float((err < 3.0).mean()), 3),
+            "final_formation_error_m": round(float(err.max()), 3) if len(err) else None,
+            "crossed_fraction": round(float((err < 3.0).sum()) / len(ids), 3),  # a dropped vehicle has not
             "flip_s": round(reference.t_flip_s, 2), "intruder_pass_s": round(reference.intruder_pass_s, 2),
             "intruder_tracked": bool(gcs.state.adsb), "cylinders": len(scene.cylinders),
             "left_offboard": left_offboard}
