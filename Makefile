@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+KERNEL_STAMP := $(VENV)/.kernel-stamp
 VEHICLES ?= 5
 SPEEDUP ?= 1
 
@@ -15,22 +16,28 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $(STAMP)
 
-run: $(STAMP)
+# numba compiles the emulator's flight kernel once (10-20 s on this machine) and caches it beside its
+# source; doing it here keeps that out of the first emulator start (and a test's heartbeat wait).
+$(KERNEL_STAMP): $(STAMP) autopilot_sim/batch_kernel.py
+	$(PY) -c "from autopilot_sim.compiled_plant import warm_up; print(f'flight kernel ready ({warm_up():.1f} s)')"
+	@touch $(KERNEL_STAMP)
+
+run: $(KERNEL_STAMP)
 	$(VENV)/bin/uavcluster up --vehicles $(VEHICLES) --world demo --speedup $(SPEEDUP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
-test: $(STAMP) lint
+test: $(KERNEL_STAMP) lint
 	env -u PX4_SITL_BIN $(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
-test-px4: $(STAMP)
+test-px4: $(KERNEL_STAMP)
 	@test -n "$(PX4_SITL_BIN)" || { echo "make test-px4: set PX4_SITL_BIN=/path/to/PX4-Autopilot/build/px4_sitl_default/bin/px4"; exit 2; }
 	$(PY) -m pytest -q tests/px4 -rs; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
-bench-sim: $(STAMP)
+bench-sim: $(KERNEL_STAMP)
 	$(VENV)/bin/uavcluster bench sim --vehicles 200 --seconds 10 --json
 
 clean:

@@ -1,10 +1,13 @@
-"""Compiled inner loop of `BatchPlant`: the PX4-like cascade and the RK4 step fused per vehicle.
+"""The plant's compiled inner loop (of `Fleet` and `BatchPlant`): the PX4-like cascade, the RK4 step
+and ground contact fused per vehicle.
 
-`CascadedController.compute` and `QuadrotorDynamics.rk4_step` are written for whole-fleet numpy
-arrays; for a benchmark's few hundred vehicles each physics step is then hundreds of small numpy
-calls, dominated by call overhead. `advance_plant` does exactly the same arithmetic (same
-formulas, same operation order, same branches) for one vehicle at a time in a numba-compiled loop,
-for all the physics steps of a frame in one call, updating the caller's arrays in place.
+`CascadedController.compute`, `QuadrotorDynamics.rk4_step` and `QuadrotorDynamics.apply_ground`
+are written for whole-fleet numpy arrays; for a few hundred vehicles each physics step is then
+hundreds of small numpy calls, dominated by call overhead. `advance_plant` does exactly the same
+arithmetic (same formulas, same operation order, same branches) for one vehicle at a time in a
+numba-compiled loop, for all the physics steps of a frame in one call, updating the caller's arrays
+in place. Wind, external acceleration (Fleet's disturbance) and the ground height are inputs;
+autopilot_sim.compiled_plant is the Python side that calls it.
 
 The arithmetic is a transcription, not a shared source: tests/test_batch_plant.py compares this
 kernel with the numpy code, so any change to controller.py or physics.py that is not mirrored here
@@ -22,20 +25,20 @@ import numba
 import numpy as np
 
 from .controller import ATTITUDE_LAG_S, IDLE_THRUST_FRACTION, MIXER_TOL_N, MOTORS_FLYING, MOTORS_OFF, SETTLE_TIME_S
-from .physics import GRAVITY_MPS2, Airframe
+from .physics import GRAVITY_MPS2, LIFTOFF_TOL_MPS, Airframe
 
 # Slots of the constants vector (one small array instead of a dozen scalar arguments).
 C_MASS, C_ROTOR_MAX, C_MOTOR_TAU, C_DRAG_LIN, C_DRAG_QUAD, C_GRAVITY = 0, 1, 2, 3, 4, 5
 C_SETTLE, C_LAG, C_IDLE, C_MOTORS_FLYING, C_MOTORS_OFF = 6, 7, 8, 9, 10
 C_IX, C_IY, C_IZ = 11, 12, 13
-C_MIXER_TOL = 14
-N_CONSTANTS = 15
+C_MIXER_TOL, C_LIFTOFF_TOL = 14, 15
+N_CONSTANTS = 16
 _FLOAT_MAX = np.finfo(np.float64).max  # what np.nan_to_num makes of +inf
 
-# Argument groups in the kernel's order: BatchPlant gathers them by these attribute names.
+# Argument groups in the kernel's order: CompiledPlant gathers them by these attribute names.
 STATE_FIELDS = ("pos_ned_m", "vel_ned_mps", "quat_wxyz", "rate_frd_radps", "rotor_thrust_n")
 CONTROLLER_FIELDS = ("vel_smooth", "acc_smooth", "vel_integral", "yaw_hold", "needs_reset", "acc_cmd",
-                     "collective_n", "_vel_des", "_acc_sp", "_yawrate_sp", "_kp", "_ki")
+                     "_vel_des", "_acc_sp", "_yawrate_sp", "_kp", "_ki")
 SETPOINT_FIELDS = ("pos_ned_m", "vel_ned_mps", "acc_ned_mps2", "yaw_rad", "yawrate_radps", "speed_xy_mps",
                    "speed_up_mps", "speed_down_mps", "attitude_mode", "attitude_quat", "attitude_thrust", "motors",
                    "smooth", "acc_xy_mps2", "acc_up_mps2", "jerk_mps3", "climb_limit_mps")
@@ -60,13 +63,14 @@ def kernel_constants(airframe: Airframe) -> np.ndarray:
     c[C_MOTORS_OFF] = MOTORS_OFF
     c[C_IX], c[C_IY], c[C_IZ] = airframe.inertia_kgm2
     c[C_MIXER_TOL] = MIXER_TOL_N
+    c[C_LIFTOFF_TOL] = LIFTOFF_TOL_MPS
     return c
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _derivatives(x: np.ndarray, thrust_cmd: np.ndarray, mixer: np.ndarray, c: np.ndarray,
-                 out: np.ndarray) -> None:
-    """QuadrotorDynamics.derivatives for one vehicle without wind or external acceleration.
+def _derivatives(x: np.ndarray, thrust_cmd: np.ndarray, wind0: float, wind1: float, wind2: float, ext0: float,
+                 ext1: float, ext2: float, mixer: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
+    """QuadrotorDynamics.derivatives for one vehicle, wind and external acceleration in NED.
 
     x = [vel(3), quat(4), rate(3), rotor thrust(4)]; out gets their time derivatives.
     """
@@ -78,12 +82,12 @@ def _derivatives(x: np.ndarray, thrust_cmd: np.ndarray, mixer: np.ndarray, c: np
     wrench3 = x[10] * mixer[3, 0] + x[11] * mixer[3, 1] + x[12] * mixer[3, 2] + x[13] * mixer[3, 3]
     mass = c[C_MASS]
     u1_m = wrench0 / mass
-    air0, air1, air2 = x[0] - 0.0, x[1] - 0.0, x[2] - 0.0
+    air0, air1, air2 = x[0] - wind0, x[1] - wind1, x[2] - wind2
     speed = np.sqrt(air0 * air0 + air1 * air1 + air2 * air2)
     drag_per_mass = (c[C_DRAG_LIN] + c[C_DRAG_QUAD] * speed) / mass
-    out[0] = -2.0 * (qx * qz + w * qy) * u1_m - drag_per_mass * air0 + 0.0
-    out[1] = -2.0 * (qy * qz - w * qx) * u1_m - drag_per_mass * air1 + 0.0
-    out[2] = -(1.0 - 2.0 * (qx * qx + qy * qy)) * u1_m + c[C_GRAVITY] - drag_per_mass * air2 + 0.0
+    out[0] = -2.0 * (qx * qz + w * qy) * u1_m - drag_per_mass * air0 + ext0
+    out[1] = -2.0 * (qy * qz - w * qx) * u1_m - drag_per_mass * air1 + ext1
+    out[2] = -(1.0 - 2.0 * (qx * qx + qy * qy)) * u1_m + c[C_GRAVITY] - drag_per_mass * air2 + ext2
     out[3] = -0.5 * (qx * p + qy * q + qz * r)
     out[4] = 0.5 * (w * p + qy * r - qz * q)
     out[5] = 0.5 * (w * q - qx * r + qz * p)
@@ -100,7 +104,8 @@ def _derivatives(x: np.ndarray, thrust_cmd: np.ndarray, mixer: np.ndarray, c: np
 @numba.njit(cache=True, error_model="numpy")
 def advance_plant(outer_at, dt_s,
                   pos, vel, quat, rate, rotor, accel_out,
-                  vel_smooth, acc_smooth, vel_integral, yaw_hold, needs_reset, acc_cmd, collective_n,
+                  wind, external_accel, ground_down, on_ground, collective_at,
+                  vel_smooth, acc_smooth, vel_integral, yaw_hold, needs_reset, acc_cmd,
                   vel_des, acc_sp, yawrate_sp, kp, ki,
                   sp_pos, sp_vel, sp_acc, sp_yaw, sp_yawrate, sp_speed_xy, sp_speed_up, sp_speed_dn,
                   sp_attitude_mode, sp_attitude_quat, sp_attitude_thrust, sp_motors,
@@ -110,11 +115,16 @@ def advance_plant(outer_at, dt_s,
                   g_hover_thrust, g_att_p, g_rate_max, g_rate_bandwidth,
                   mixer, mixer_inv, c):  # pragma: no cover - compiled; tests compare it with the numpy path
     """len(outer_at) physics steps for every vehicle: CascadedController.compute (with the position
-    loop where outer_at is True) then QuadrotorDynamics.rk4_step, state and controller arrays
-    updated in place. accel_out gets the last step's mean RK4 acceleration."""
+    loop where outer_at is True), QuadrotorDynamics.rk4_step and .apply_ground, state and
+    controller arrays updated in place.
+
+    wind (N,3) holds for every step; external_accel (steps,N,3) acts on a vehicle only while it is
+    off the ground (on_ground (N,) is read and written, as Fleet.resting). accel_out gets the last
+    step's mean RK4 acceleration, collective_at (steps,N) every step's rotor thrust sum."""
     n = pos.shape[0]
     rotor_max = c[C_ROTOR_MAX]
     mixer_tol = c[C_MIXER_TOL]
+    liftoff_tol = c[C_LIFTOFF_TOL]
     thrust_max = 4.0 * rotor_max
     gravity = c[C_GRAVITY]
     settle = c[C_SETTLE]
@@ -140,6 +150,8 @@ def advance_plant(outer_at, dt_s,
     d3 = np.empty(14)
     d4 = np.empty(14)
     for i in range(n):
+        wind0, wind1, wind2 = wind[i, 0], wind[i, 1], wind[i, 2]
+        ground = ground_down[i]
         flying = sp_motors[i] == motors_flying
         smooth = sp_smooth[i]
         # CascadedController._traj_limits
@@ -351,25 +363,29 @@ def advance_plant(outer_at, dt_s,
                 idle = 0.0 if sp_motors[i] == motors_off else c[C_IDLE] * rotor_max
                 for m in range(4):
                     thrust[m] = idle
-            collective_n[i] = thrust[0] + thrust[1] + thrust[2] + thrust[3]
+            collective_at[step, i] = thrust[0] + thrust[1] + thrust[2] + thrust[3]
 
-            # -- QuadrotorDynamics.rk4_step with the command held
+            # -- QuadrotorDynamics.rk4_step with the command held; the ground holds what rests on it
+            if on_ground[i]:
+                ext0 = ext1 = ext2 = 0.0
+            else:
+                ext0, ext1, ext2 = external_accel[step, i, 0], external_accel[step, i, 1], external_accel[step, i, 2]
             for j in range(3):
                 x0[j] = vel[i, j]
                 x0[7 + j] = rate[i, j]
             for j in range(4):
                 x0[3 + j] = quat[i, j]
                 x0[10 + j] = rotor[i, j]
-            _derivatives(x0, thrust, mixer, c, d1)
+            _derivatives(x0, thrust, wind0, wind1, wind2, ext0, ext1, ext2, mixer, c, d1)
             for j in range(14):
                 x2[j] = x0[j] + h * d1[j]
-            _derivatives(x2, thrust, mixer, c, d2)
+            _derivatives(x2, thrust, wind0, wind1, wind2, ext0, ext1, ext2, mixer, c, d2)
             for j in range(14):
                 x3[j] = x0[j] + h * d2[j]
-            _derivatives(x3, thrust, mixer, c, d3)
+            _derivatives(x3, thrust, wind0, wind1, wind2, ext0, ext1, ext2, mixer, c, d3)
             for j in range(14):
                 x4[j] = x0[j] + dt_s * d3[j]
-            _derivatives(x4, thrust, mixer, c, d4)
+            _derivatives(x4, thrust, wind0, wind1, wind2, ext0, ext1, ext2, mixer, c, d4)
             for j in range(14):
                 xs[j] = d1[j] + 2 * d2[j] + 2 * d3[j] + d4[j]
             for j in range(3):
@@ -386,6 +402,18 @@ def advance_plant(outer_at, dt_s,
             quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3] = qw / qn, qa / qn, qb / qn, qc / qn
             for j in range(4):
                 rotor[i, j] = min(max(x0[10 + j] + k6 * xs[10 + j], 0.0), rotor_max)
+
+            # -- QuadrotorDynamics.apply_ground: stopped and levelled (yaw kept) unless lifting off
+            on_ground[i] = pos[i, 2] >= ground
+            if on_ground[i]:
+                pos[i, 2] = ground
+                if vel[i, 2] >= -liftoff_tol:
+                    for j in range(3):
+                        vel[i, j] = 0.0
+                        rate[i, j] = 0.0
+                    w, qx, qy, qz = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+                    yaw = np.arctan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+                    quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3] = np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -6,16 +6,16 @@ capped at MAVLink's 250 system ids. A benchmark that flies thousands of independ
 into motion: `QuadrotorDynamics` (RK4, eq 3) and `CascadedController` (PX4 cascade) with the
 same `Gains` built from the same parameters. `BatchPlant` is exactly that loop of `Fleet.step`
 for vehicles that are armed, airborne and in OFFBOARD: the position loop runs at the start of
-every frame, the controller and RK4 at every physics step. Collisions, ground contact,
-disturbance and wind are the caller's business (benchmarks check collisions themselves).
+every frame, the controller and RK4 at every physics step. No wind, no disturbance, no ground
+(Fleet has them); collisions are the caller's business (benchmarks check them themselves).
 
 Same setpoints give the same states as `Fleet` (tests/test_batch_plant.py shows it to 1e-9 m).
 `physics_hz` may be set below Fleet's 250 Hz floor for speed; that test also bounds the
 trajectory difference it causes.
 
-Two backends compute the same thing: "numpy" calls `CascadedController.compute` and
+Two backends compute the same thing, as for Fleet: "numpy" calls `CascadedController.compute` and
 `QuadrotorDynamics.rk4_step` (the reference, hundreds of small array calls per physics step) and
-"numba" (the default) runs autopilot_sim.batch_kernel, a compiled transcription of both that
+"numba" (the default) runs autopilot_sim.compiled_plant, a compiled transcription of both that
 advances every vehicle through a whole frame in one call, on the same state and controller
 arrays, so `keep()` and switching between `step()` and `run_frame()` work for both.
 They agree to round-off (~1e-14 m). The mixer's yaw-room test carries a 1 nN tolerance
@@ -27,10 +27,10 @@ elsewhere, so long benchmark runs of the two backends agree statistically, not b
 from __future__ import annotations
 
 from collections.abc import Mapping
-from types import ModuleType
 
 import numpy as np
 
+from .compiled_plant import BACKENDS, CompiledPlant
 from .controller import MOTORS_FLYING, CascadedController, Gains, Setpoints
 from .errors import SimError
 from .fleet import _gains_from_params
@@ -67,9 +67,8 @@ class BatchPlant:
         self.time_s = 0.0
         self._step_count = 0
         self.backend = backend
-        if backend == "numba":
-            self._constants = _batch_kernel().kernel_constants(self.airframe)
-            self._mixers = (np.ascontiguousarray(self.dynamics.mixer), np.ascontiguousarray(self.controller.mixer_inv))
+        self._compiled = (CompiledPlant(self.airframe, self.dynamics.mixer, self.controller.mixer_inv)
+                          if backend == "numba" else None)
 
     def start_airborne(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None,
                        yaw_rad: np.ndarray | None = None) -> None:
@@ -137,48 +136,12 @@ class BatchPlant:
 
     def _advance(self, steps: int) -> None:
         """`steps` physics steps in one kernel call, the position loop where the numpy path runs it."""
-        kernel, ctl, st = _batch_kernel(), self.controller, self.state
-        if self.setpoints.motors.dtype != np.int8 or self.gains.rate_bandwidth.shape != (3,):
-            raise SimError("the numba backend needs int8 motor codes and one (3,) rate_bandwidth for all vehicles")
+        n = self.count
         outer_at = (self._step_count + np.arange(steps)) % self.steps_per_frame == 0
-        if ctl._vel_des is None:  # compute() runs its position loop when it has none yet
-            outer_at[0] = True
-            for name in ("_vel_des", "_acc_sp", "_kp", "_ki"):
-                setattr(ctl, name, np.zeros((self.count, 3)))
-            ctl._yawrate_sp = np.zeros(self.count)
-        # The numpy path leaves new state arrays after every step, so a caller's reference to an
-        # old one is a snapshot; copying before updating in place keeps that.
-        for name in kernel.STATE_FIELDS:
-            setattr(st, name, np.array(getattr(st, name), dtype=float, order="C"))
-        self.accel_ned_mps2 = np.empty((self.count, 3))
-        kernel.advance_plant(outer_at, self.dt_s, *(getattr(st, f) for f in kernel.STATE_FIELDS), self.accel_ned_mps2,
-                             *_contiguous(ctl, kernel.CONTROLLER_FIELDS),
-                             *_contiguous(self.setpoints, kernel.SETPOINT_FIELDS),
-                             *_contiguous(self.gains, kernel.GAIN_FIELDS), *self._mixers, self._constants)
+        no_ground = np.full(n, np.inf)  # BatchPlant flies in the air only
+        self.accel_ned_mps2, _ = self._compiled.advance(
+            self.state, self.controller, self.setpoints, self.gains, self.dt_s, outer_at, np.zeros((n, 3)),
+            np.zeros((steps, n, 3)), no_ground, np.zeros(n, dtype=bool))
         for _ in range(steps):  # the same float sum as the numpy path's one addition per step
             self.time_s += self.dt_s
         self._step_count += steps
-
-
-BACKENDS = ("numba", "numpy")
-
-
-def _batch_kernel() -> ModuleType:
-    """autopilot_sim.batch_kernel, imported on first use: numba's import and the kernel's (cached)
-    compilation cost only the numba backend's users."""
-    from . import batch_kernel
-
-    return batch_kernel
-
-
-def _contiguous(obj: object, names: tuple[str, ...]) -> list[np.ndarray]:
-    """obj's arrays by name, each made C-contiguous in place if it is not (the kernel writes into
-    them and is compiled for contiguous layouts; bool and int8 arrays keep their dtype)."""
-    out = []
-    for name in names:
-        arr = getattr(obj, name)
-        if not (isinstance(arr, np.ndarray) and arr.flags.c_contiguous):
-            arr = np.ascontiguousarray(arr)
-            setattr(obj, name, arr)
-        out.append(arr)
-    return out

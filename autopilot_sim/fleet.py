@@ -1,9 +1,12 @@
-"""The simulated fleet: N vehicles, one vectorised physics + controller, one synchronous step.
+"""The simulated fleet: N vehicles, one compiled physics + controller, one synchronous step.
 
-`Fleet.step(dt_s)` advances every vehicle by one physics step. Per-vehicle autopilot logic
-(modes, failsafes, missions) runs at the frame rate `frame_hz`, the controller and RK4
-integration at every step. No sockets and no clocks: time is what `step` is told, so
-benchmarks can fly thousands of runs in-process and tests are deterministic.
+`Fleet.step(dt_s)` advances every vehicle by one physics step, `Fleet.run_frame()` by the rest of
+a frame. Per-vehicle autopilot logic (modes, failsafes, missions) runs at the frame rate
+`frame_hz`, the controller, RK4 integration and ground contact at every step: the steps of a frame
+in one call of the compiled kernel (autopilot_sim.compiled_plant), or, with
+`FleetConfig.plant_backend="numpy"`, in the numpy reference implementation the tests compare it
+with. No sockets and no clocks: time is what `step` is told, so benchmarks can fly thousands of
+runs in-process and tests are deterministic.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .compiled_plant import BACKENDS, CompiledPlant, warm_up
 from .controller import MOTORS_FLYING, MOTORS_IDLE, CascadedController, Gains, Setpoints
 from .errors import SimError
 from .estimator_noise import EstimatorNoise
@@ -45,6 +49,7 @@ class FleetConfig:
     disturbance_mps2: float | None = None  # F of F*sin(t); None = use each vehicle's SIM_DIST_F
     param_overrides: dict[str, float] = field(default_factory=dict)
     airframe: Airframe = field(default_factory=Airframe)
+    plant_backend: str = "numba"  # "numpy": the reference implementation (tests compare the two)
 
 
 def _gains_from_params(stores: list[ParamStore]) -> Gains:
@@ -84,6 +89,8 @@ class Fleet:
                            f"own GCS ports for larger fleets")
         if config.physics_hz < 250 - 1e-9:
             raise SimError("physics must run at 250 Hz or more")
+        if config.plant_backend not in BACKENDS:
+            raise SimError(f"plant_backend must be one of {', '.join(BACKENDS)}, got {config.plant_backend!r}")
         self.config = config
         self.world = world or World()
         self.rng = np.random.default_rng(config.seed)
@@ -101,6 +108,10 @@ class Fleet:
         self.airframe = config.airframe
         self.dynamics = QuadrotorDynamics(self.airframe)
         self.controller = CascadedController(self.airframe, n)
+        self._compiled = None
+        if config.plant_backend == "numba":
+            warm_up()  # load (or compile) the kernel now, before the caller's clock starts
+            self._compiled = CompiledPlant(self.airframe, self.dynamics.mixer, self.controller.mixer_inv)
         self.setpoints = Setpoints.idle(n)
         self.ground_down_m = spawn[:, 2].copy()
         self.vehicles: list[Vehicle] = []
@@ -151,33 +162,76 @@ class Fleet:
     # -- the step ------------------------------------------------------------------------------
     def step(self, dt_s: float | None = None) -> None:
         """Advance the whole fleet by one physics step of dt_s (default 1/physics_hz)."""
-        dt = self.dt_s if dt_s is None else float(dt_s)
-        frame_start = self._step_count % self.steps_per_frame == 0
-        if frame_start:
-            self._frame_update()
-        thrust_cmd = self.controller.compute(self.state, self.setpoints, self.gains, dt, outer=frame_start)
-        ext = self._disturbance()
-        self.accel_ned_mps2 = self.dynamics.rk4_step(self.state, thrust_cmd, dt, ext, self.wind)
-        self.resting = self.dynamics.apply_ground(self.state, self.ground_down_m)
-        self._drain_battery(dt)
-        self.time_s += dt
-        self._step_count += 1
+        self.advance(1, dt_s)
 
     def run(self, seconds: float) -> None:
-        for _ in range(int(round(seconds / self.dt_s))):
-            self.step()
+        self.advance(int(round(seconds / self.dt_s)))
 
-    def _disturbance(self) -> np.ndarray | float:
+    def run_frame(self) -> int:
+        """Advance to the next frame start (a whole frame from one); returns the steps taken."""
+        steps = self.steps_per_frame - self._step_count % self.steps_per_frame
+        self.advance(steps)
+        return steps
+
+    def advance(self, steps: int, dt_s: float | None = None) -> None:
+        """`steps` physics steps of dt_s: the autopilot logic at each frame start, the plant in
+        runs of steps that stay within one frame (one kernel call each)."""
+        dt = self.dt_s if dt_s is None else float(dt_s)
+        while steps > 0:
+            into_frame = self._step_count % self.steps_per_frame
+            if into_frame == 0:
+                self._frame_update()
+            run = min(steps, self.steps_per_frame - into_frame)
+            if self._compiled is None:
+                self._reference_steps(run, dt, frame_start=into_frame == 0)
+            else:
+                self._compiled_steps(run, dt, frame_start=into_frame == 0)
+            steps -= run
+
+    def _compiled_steps(self, steps: int, dt: float, frame_start: bool) -> None:
+        outer_at = np.zeros(steps, dtype=bool)
+        outer_at[0] = frame_start
+        ext = np.zeros((steps, self.count, 3))
+        t = self.time_s
+        for k in range(steps):  # each step's start time, summed as the reference path sums it
+            amplitude = self._disturbance_mps2(t)
+            if amplitude is not None:
+                ext[k] = amplitude[:, None]  # the kernel applies it to vehicles off the ground only
+            t += dt
+        self.resting = self.resting.copy()  # a snapshot for whoever holds the old one, as the numpy path
+        self.accel_ned_mps2, collective_at = self._compiled.advance(
+            self.state, self.controller, self.setpoints, self.gains, dt, outer_at, self.wind, ext,
+            self.ground_down_m, self.resting)
+        for k in range(steps):
+            self._drain_battery(dt, collective_at[k])
+            self.time_s += dt
+        self._step_count += steps
+
+    def _reference_steps(self, steps: int, dt: float, frame_start: bool) -> None:
+        """The same steps with CascadedController.compute and QuadrotorDynamics (numpy)."""
+        for k in range(steps):
+            thrust_cmd = self.controller.compute(self.state, self.setpoints, self.gains, dt,
+                                                 outer=frame_start and k == 0)
+            amplitude = self._disturbance_mps2(self.time_s)
+            ext = 0.0 if amplitude is None else (amplitude * ~self.resting)[:, None] * np.ones((1, 3))
+            self.accel_ned_mps2 = self.dynamics.rk4_step(self.state, thrust_cmd, dt, ext, self.wind)
+            self.resting = self.dynamics.apply_ground(self.state, self.ground_down_m)
+            self._drain_battery(dt, self.controller.collective_n)
+            self.time_s += dt
+            self._step_count += 1
+
+    def _disturbance_mps2(self, time_s: float) -> np.ndarray | None:
+        """The per-axis disturbance F sin(t) of every vehicle at time_s (None: none anywhere); the
+        ground cancels it for a vehicle resting on it."""
         f = self._dist_f if self.config.disturbance_mps2 is None else np.full(self.count, self.config.disturbance_mps2)
         if not np.any(f):
-            return 0.0
-        airborne = ~self.resting
-        return (f * np.sin(self.time_s) * airborne)[:, None] * np.ones((1, 3))
+            return None
+        return f * np.sin(time_s)
 
-    def _drain_battery(self, dt: float) -> None:
+    def _drain_battery(self, dt: float, collective_n: np.ndarray) -> None:
         flying = self.setpoints.motors == MOTORS_FLYING
         hover_n = self.airframe.mass_kg * GRAVITY_MPS2
-        load = np.maximum(self.controller.collective_n / hover_n, 0.0)
+        load = np.maximum(collective_n / hover_n, 0.0)
         # Electrical power grows like thrust^1.5 (momentum theory); idle and avionics draw a little.
         current = np.where(flying, self._hover_a * load**1.5, np.where(self.setpoints.motors > 0, 1.5, 0.3))
         self.battery_current_a = current

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 GRAVITY_MPS2 = 9.80665
+# A vehicle at the ground climbing slower than this is held at rest by it; a faster climb lifts off.
+LIFTOFF_TOL_MPS = 1e-6
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,7 @@ class QuadrotorDynamics:
         if not below.any():
             return below
         s.pos_ned_m[below, 2] = ground_down_m[below]
-        resting = below & (s.vel_ned_mps[:, 2] >= -1e-6)
+        resting = below & (s.vel_ned_mps[:, 2] >= -LIFTOFF_TOL_MPS)
         # Upward acceleration (thrust exceeding weight) lifts off; otherwise the ground holds it.
         if resting.any():
             s.vel_ned_mps[resting] = 0.0

@@ -74,9 +74,7 @@ class Runner:
                                 sent=self._sent())
                 if duration_s is not None and now - start >= duration_s + warmup_s:
                     break
-                for _ in range(fleet.steps_per_frame):
-                    fleet.step()
-                steps += fleet.steps_per_frame
+                steps += fleet.run_frame()
                 frames += 1
                 server.after_frame()
                 next_frame += frame_wall

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import subprocess
@@ -34,10 +35,21 @@ class SimProcess:
         return self.log_path.read_text() if self.log_path.exists() else ""
 
 
+@functools.cache
+def _flight_kernel_cached() -> None:
+    """Compile the emulator's flight kernel into numba's cache here, once per session, if it is
+    missing or stale (a fresh clone without `make`, a changed kernel): an emulator process then
+    loads it in about a second instead of compiling it inside a test's heartbeat timeout."""
+    from autopilot_sim.compiled_plant import warm_up
+
+    warm_up()
+
+
 @contextlib.contextmanager
 def run_sim(tmp_path: Path, vehicles: int = 1, speedup: float = 1.0, extra: list[str] | None = None,
             gcs_port: int | None = None) -> Iterator[SimProcess]:
     """An emulator process; gcs_port overrides where its GCS link sends (e.g. a relay)."""
+    _flight_kernel_cached()
     base, gcs = free_port_plan(vehicles)
     gcs = gcs_port or gcs
     log_path = tmp_path / f"sim-{base}.log"

@@ -141,7 +141,7 @@ def _fly_varied(backend: str, physics_hz: float, tweak_kernel: bool = False) -> 
     if tweak_kernel:
         from autopilot_sim.batch_kernel import C_SETTLE
 
-        plant._constants[C_SETTLE] *= 1.01
+        plant._compiled._constants[C_SETTLE] *= 1.01
     start = np.column_stack([4.0 * np.arange(n), np.zeros(n), np.full(n, -10.0)])
     start_yaw = np.linspace(-3.0, 3.0, n)
     plant.start_airborne(start, yaw_rad=start_yaw)
@@ -214,3 +214,63 @@ def test_numba_backend_keeps_the_numpy_paths_array_semantics() -> None:
     assert plant.time_s == pytest.approx(plant.frame_dt_s)
     with pytest.raises(SimError, match="backend"):
         BatchPlant(2, backend="cuda")
+
+
+def _fly_fleet(backend: str, wind: tuple[float, float, float] = (2.0, -1.0, 0.3),
+               disturbance: float = 0.6) -> list[np.ndarray]:
+    """20 s of four vehicles from the ground in wind and the F sin(t) disturbance: spool-up, the
+    takeoff ramp and lift-off, a reposition (the auto modes' smoothed trajectory), a landing to
+    touchdown, a kill in the air (a free fall onto the ground) and an OFFBOARD velocity climb,
+    stepped by step(), run_frame() and run(). Returns the state after every frame."""
+    from autopilot_sim.modes import FlightMode
+
+    spawn = [{"north_m": 0.0, "east_m": 0.0}, {"north_m": 8.0, "east_m": 0.0}, {"north_m": 0.0, "east_m": 8.0},
+             {"north_m": 8.0, "east_m": 8.0}]
+    fleet = Fleet(FleetConfig(vehicles=4, wind_ned_mps=wind, disturbance_mps2=disturbance, plant_backend=backend),
+                  World(spawn=spawn))
+    for v in fleet.vehicles:
+        assert v.arm().ok
+        assert v.takeoff(v.home_alt_amsl_m + 6.0).ok
+    nan3 = np.full(3, np.nan)
+    out = []
+    for f in range(1000):
+        v0, v1, v2, v3 = fleet.vehicles
+        if f == 450:
+            lat, lon, _ = fleet.frame.to_geodetic(fleet.origins_ned[:1] + [[15.0, -5.0, 0.0]])
+            assert v0.reposition(float(lat[0]), float(lon[0]), v0.home_alt_amsl_m + 8.0, 6.0).ok
+            assert v1.land().ok
+            assert v2.disarm(force=True).ok
+        if f >= 440:
+            v3.set_offboard_target(OffboardTarget(nan3, np.array([1.0, 0.5, -1.0]), nan3, math.nan, 0.3,
+                                                  fleet.time_s))
+        if f == 450:
+            assert v3.set_mode(FlightMode.OFFBOARD).ok
+        if f % 10 == 3:  # a frame in single steps
+            for _ in range(fleet.steps_per_frame):
+                fleet.step()
+        elif f % 10 == 6:  # one step, then the rest of the frame
+            fleet.step()
+            assert fleet.run_frame() == fleet.steps_per_frame - 1
+        elif f % 10 == 8:
+            fleet.run(fleet.frame_dt_s)
+        else:
+            fleet.run_frame()
+        st = fleet.state
+        out.append(np.hstack([st.pos_ned_m, st.vel_ned_mps, st.quat_wxyz, st.rotor_thrust_n,
+                              fleet.battery_consumed_mah[:, None], fleet.resting[:, None], fleet.accel_ned_mps2]))
+    return out
+
+
+def test_the_fleets_compiled_plant_equals_its_numpy_reference() -> None:
+    ref, fast = _fly_fleet("numpy"), _fly_fleet("numba")
+    worst = max(float(np.abs(a - b).max()) for a, b in zip(ref, fast, strict=True))
+    assert worst <= 1e-9
+    alt = [-a[:, 2] for a in ref]
+    assert max(alt[449]) > 5.0 and min(alt[449]) > 5.0  # all four took off (the ground's spool-up and ramp)
+    assert alt[-1][1] == alt[0][1] and alt[-1][2] == alt[0][2]  # landed, and fell, back onto the ground
+    assert ref[0][:, 15].all() and not ref[449][:, 15].any() and ref[-1][1:3, 15].all()  # resting on it
+    assert np.hypot(*(ref[-1][0, :2] - ref[0][0, :2])) > 10.0  # the reposition flew
+    # Wind and disturbance are real inputs of the kernel: without them the flight differs far
+    # beyond the tolerance.
+    calm = _fly_fleet("numba", wind=(0.0, 0.0, 0.0), disturbance=0.0)
+    assert max(float(np.abs(a[:, :3] - b[:, :3]).max()) for a, b in zip(ref, calm, strict=True)) > 0.05
