@@ -19,6 +19,7 @@ from gcs.control.mpc import EventTriggeredMpc
 from gcs.formation_flight import FormationFlight, FormationPlan, LoopStats
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
+from gcs.px4 import mode_name
 from tests.sitl import run_sim
 
 pytestmark = pytest.mark.sitl
@@ -239,8 +240,14 @@ def test_a_dropped_link_triggers_that_vehicles_failsafe_while_the_rest_keep_form
             assert_formation_held(pos[active], slots, 2.0, lost.seconds(), SIH_SHAPE_TOL_M)
             link.datagram = original
             link.peers[5] = addr
-            hb = await gcs.wait_message(5, "HEARTBEAT", timeout_s=5)
-            assert hb is not None and (hb.custom_mode >> 24) & 0xFF == 3  # AUTO.LOITER: the failsafe held
+            # The failsafe fires COM_OF_LOSS_T (6 s) of the emulator's time after the last setpoint;
+            # a loaded host gives it less than 3x wall time, so poll its mode with a deadline.
+            deadline = asyncio.get_running_loop().time() + 30.0
+            mode = None
+            while mode != "HOLD" and asyncio.get_running_loop().time() < deadline:
+                hb = await gcs.wait_message(5, "HEARTBEAT", timeout_s=5)
+                mode = None if hb is None else mode_name(hb.custom_mode)
+            assert mode == "HOLD", f"vehicle 5 in {mode}: its offboard-loss failsafe did not hold"
             await flight.disengage()
         finally:
             await gcs.close()

@@ -39,7 +39,7 @@ def _intruder(gcs: GroundControl, icao: int, alt_m: float, climb_mps: float = 0.
 
 
 def _flight(obstacles: Obstacles, n: int = 2) -> FormationFlight:
-    gcs = GroundControl()
+    gcs = GroundControl(clock=lambda: 100.0)  # no event loop here: the tracks' ages need a clock
     for k in range(n):
         _vehicle(gcs, k + 1, 5.0 * k)
     plan = FormationPlan(Formation.custom(np.array([[5.0 * k, 0.0] for k in range(n)]), "line"),
