@@ -77,24 +77,19 @@ def rest_to_rest_s(d: float, v: float, a: float) -> float:
 
 
 def average_velocity_bound_s(d: np.ndarray, limits: Limits, ref_vel: np.ndarray, heading: float) -> float:
-    """Smallest T with ref_vel + d/T feasible (speed <= max, along-track >= min): by bisection."""
+    """Smallest T with ref_vel + d/T feasible (speed <= max, along-track >= min).
+
+    In s = 1/T both conditions are convex and hold at s = 0 (the reference itself is feasible),
+    so the feasible s form an interval [s_lo, s_hi] around 0 and T = 1/s_hi in closed form:
+    |ref + s d|^2 <= v_max^2 is a quadratic's upper root, the along-track minimum a half-line."""
     e = np.array([math.cos(heading), math.sin(heading)])
-
-    def feasible(t: float) -> bool:
-        v = ref_vel + d / t
-        ok = np.linalg.norm(v) <= limits.speed_max_mps + 1e-12
-        return ok and (limits.along_track_min_mps is None or v @ e >= limits.along_track_min_mps - 1e-12)
-
-    lo, hi = 1e-6, 1e6
-    if feasible(lo):
-        return 0.0
-    for _ in range(200):
-        mid = math.sqrt(lo * hi)
-        if feasible(mid):
-            hi = mid
-        else:
-            lo = mid
-    return hi
+    a, b = float(d @ d), 2.0 * float(ref_vel @ d)
+    c = float(ref_vel @ ref_vel) - (limits.speed_max_mps + 1e-12) ** 2
+    s_hi = math.inf if a == 0.0 else (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+    along = float(d @ e)
+    if limits.along_track_min_mps is not None and along < 0.0:
+        s_hi = min(s_hi, (float(ref_vel @ e) - limits.along_track_min_mps + 1e-12) / -along)
+    return 0.0 if s_hi >= 1e6 else 1.0 / s_hi
 
 
 def lower_bound_s(start_xy: np.ndarray, slots_xy: np.ndarray, limits: Limits, ref_speed: float, heading: float
