@@ -121,8 +121,8 @@ class FormationPlan:
     vehicle_radius_m: float = 0.5
     safety: bool = True
     # "filter": the consensus law through the D-CBF safety filter (eq 31-34). "mpc": the
-    # event-triggered DCBF-MPC (eq 35-38) plans each UAV along the law's chain, the filter still
-    # guarding every tick and flying any UAV whose plan failed or came late.
+    # event-triggered DCBF-MPC (eq 35-38) plans each UAV along the law's chain; the filter guards
+    # every tick, and a UAV whose plan failed or came late flies the law through it.
     avoidance: str = "filter"
     mpc_in_process: bool = False  # plan in the loop's thread (deterministic, but a slow solve holds the tick)
     obstacles: Obstacles | None = None  # static, fleet frame, 2-D
@@ -358,9 +358,8 @@ class FormationFlight:
     def _avoid(self, t_s: float, idx: np.ndarray, p: np.ndarray, v: np.ndarray, chain: ReferenceState,
                obstacles: Obstacles | None, sp_pos: np.ndarray, sp_vel: np.ndarray, sp_acc: np.ndarray) -> None:
         """Make this tick's setpoints (updated in place) safe: the MPC's plans where it has them,
-        the safety filter for every other vehicle."""
+        the formation law elsewhere, and the safety filter over all of them."""
         nominal = chain.acc_mps2[:, :2]
-        filtered = np.ones(len(idx), dtype=bool)  # the vehicles the filter flies
         if self.mpc is not None:
             # The planner keeps every vehicle of the formation; dropped ones are left out as inactive.
             full = [np.zeros((len(self.sysids), 2)) for _ in range(4)]
@@ -370,20 +369,20 @@ class FormationFlight:
             on = step.planned[idx]
             sp_pos[on, :2], sp_vel[on, :2], sp_acc[on, :2] = (step.pos_m[idx][on], step.vel_mps[idx][on],
                                                               step.acc_mps2[idx][on])
-            # A planned vehicle keeps its plan whatever the filter would make of it (the plan's own
-            # D-CBF rows look a horizon ahead; the filter's one step would only trim it), but it
-            # takes part in the filter's problem so the vehicles the filter flies keep clear of it.
+            # The filter guards the plans too: a plan is checked every 0.2 s against predictions
+            # (an intruder that turns, a neighbour that fell back); the filter sees every tick's
+            # measured state. Where it overrides a plan the vehicle leaves it, and the planner's
+            # state-deviation trigger re-plans from where the vehicle is.
             nominal = np.where(on[:, None], step.acc_mps2[idx], nominal)
-            filtered = ~on
-            self.stats.fallbacks += int(filtered.sum())
-        if self.safety is None or not filtered.any():
+            self.stats.fallbacks += int((~on).sum())
+        if self.safety is None:
             return
         res = self.safety.solve(p[:, :2], v[:, :2], nominal, self.plan.vehicle_radius_m, obstacles)
         self.stats.filter_brakes += int(res.fallback)
-        changed = filtered & (np.linalg.norm(res.u_mps2 - nominal, axis=1) > 1e-3)
+        changed = np.linalg.norm(res.u_mps2 - nominal, axis=1) > 1e-3
         if changed.any():
-            # The filter overrides the formation: command the safe acceleration from where the
-            # vehicle is, and restart its chain there so the formation resumes smoothly.
+            # The filter overrides the formation (or the plan): command the safe acceleration from
+            # where the vehicle is, and restart its chain there so the formation resumes smoothly.
             self.stats.filter_active_ticks += 1
             u = res.u_mps2[changed]
             h = 1.0 / self.plan.rate_hz * self.time_scale
