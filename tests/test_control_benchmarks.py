@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,15 +11,12 @@ from bench import bench_control, bench_formation
 from gcs.control.consensus import Limits
 from gcs.control.tracking import TrackingIntegrator
 
-SHARED_TABLE1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "paper_table1_initial_conditions.csv"
 
-
-def test_vendored_table1_matches_the_shared_copy():
-    if not SHARED_TABLE1.exists():
-        pytest.skip("no ../shared beside this clone")
-    assert bench_formation.TABLE1.read_text() == SHARED_TABLE1.read_text()
+def test_vendored_table1_is_the_papers():
+    # bench/data/paper_table1_initial_conditions.csv: the paper's Table 1 (bearings and start points).
     angles, pos = bench_formation.load_table1()
-    assert angles[1] == pytest.approx(math.pi / 6) and pos[0].tolist() == [-70.0, 10.0]
+    assert np.allclose(angles, [0.0, math.pi / 6, math.pi / 9, -math.pi / 6, -math.pi / 9])
+    assert pos.tolist() == [[-70.0, 10.0], [-30.0, 10.0], [10.0, 50.0], [50.0, 50.0], [60.0, 10.0]]
 
 
 def test_rest_to_rest_bound_is_the_issue_formula():
