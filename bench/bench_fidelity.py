@@ -282,7 +282,7 @@ def run_emulator(speedup: float, noise: bool, seed: int) -> dict[str, float]:
 
 
 def run_px4(binary: Path) -> dict[str, float]:
-    from tests.px4.px4_sitl import run_px4_fleet
+    from .px4_sitl import run_px4_fleet
 
     with tempfile.TemporaryDirectory(prefix="fidelity-px4-") as work, \
             run_px4_fleet(binary, 1, Path(work), HOME) as fleet:

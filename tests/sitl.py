@@ -16,6 +16,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 from autopilot_sim.ports import api_port, free_port_plan  # noqa: E402
+from bench.waiting import wait_until  # noqa: E402,F401 - the tests' one polling helper
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -67,16 +68,6 @@ def run_sim(tmp_path: Path, vehicles: int = 1, speedup: float = 1.0, extra: list
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
-
-
-def wait_until(predicate, timeout_s: float, interval_s: float = 0.05, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval_s)
-    raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 class Gcs:

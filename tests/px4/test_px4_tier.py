@@ -17,6 +17,7 @@ import pymap3d
 import pytest
 from pymavlink.dialects.v20 import common as M
 
+from bench.px4_sitl import ENABLE_HINT, GCS_PORT, CuttableRelay, px4_binary, run_px4_fleet
 from gcs.cli import formation_for
 from gcs.control.consensus import Leader, Limits
 from gcs.formation_flight import FormationFlight, FormationPlan
@@ -26,8 +27,6 @@ from gcs.upload_checks import has_position
 from tests.side_link import SideLink
 from tests.sitl import wait_until
 from tests.stack import WORLD, Service, Stack, free_tcp_port, officer_token, png_ok, world_home
-
-from .px4_sitl import ENABLE_HINT, GCS_PORT, CuttableRelay, px4_binary, run_px4_fleet
 
 pytestmark = pytest.mark.skipif(px4_binary() is None, reason=ENABLE_HINT)
 N = 3

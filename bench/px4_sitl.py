@@ -1,5 +1,5 @@
-"""Real PX4 SITL (SIH quadrotors) for the PX4 test tier: start N instances, their payload processes,
-and stop them.
+"""Real PX4 SITL (SIH quadrotors) for the PX4 test tier and `bench fidelity`: start N instances,
+their payload processes, and stop them.
 
 PX4 SITL instance k is system k+1; its GCS link sends from UDP 18570+k to 14550 and its
 offboard link from 14580+k to 14540+k (fixed by PX4's startup script), so the tier's tests
@@ -22,7 +22,9 @@ from pathlib import Path
 
 import pymap3d
 
-from tests.sitl import REPO, wait_until
+from .waiting import wait_until
+
+REPO = Path(__file__).resolve().parent.parent
 
 GCS_PORT = 14550
 READY_TEXT = "Ready for takeoff"
