@@ -8,6 +8,8 @@ import json
 import logging
 import sys
 
+from gcs.signing import SigningError, parse_key
+
 from .errors import SimError
 from .fleet import Fleet, FleetConfig
 from .mavlink_server import API_PORT_BASE, GCS_PORT, SimServer, api_port
@@ -49,6 +51,13 @@ def _local_ports(text: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _signing_key(text: str) -> bytes:
+    try:
+        return parse_key(text)
+    except SigningError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=1, help="number of quadrotors (at most 250 per emulator)")
     p.add_argument("--sysid-base", type=int, default=1, help="system id of vehicle 0 (default 1)")
@@ -74,6 +83,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="F of the per-axis disturbance F*sin(t) in m/s^2 (paper: 0.6)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter on every vehicle at start (repeatable)")
+    p.add_argument("--signing-key", type=_signing_key, default=None, metavar="HEX|FILE",
+                   help="MAVLink 2 signing key of every vehicle (64 hex digits or a key file): frames are signed"
+                        " and only signed ones obeyed, like PX4 with a key on its SD card")
+    p.add_argument("--signing-dir", default=None, metavar="DIR",
+                   help="keep each vehicle's signing key in DIR/<sysid>/mavlink-signing-key.bin (PX4's file), so a"
+                        " key set with SETUP_SIGNING survives a restart")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     p.add_argument("--quiet", action="store_true")
 
@@ -101,7 +116,8 @@ def build_server(args: argparse.Namespace) -> SimServer:
         local = PX4_LOCAL_PORT_BASE if px4_plan else (0, 0)
     return SimServer(Fleet(config, world), gcs_host=args.gcs_host, gcs_port=args.gcs_port,
                      api_host=args.api_host, api_port_base=args.api_port_base, local_port_base=local,
-                     payload=not args.no_payload)
+                     payload=not args.no_payload, signing_key=getattr(args, "signing_key", None),
+                     signing_dir=getattr(args, "signing_dir", None))
 
 
 def connection_help(server: SimServer, args: argparse.Namespace) -> str:
@@ -116,6 +132,8 @@ def connection_help(server: SimServer, args: argparse.Namespace) -> str:
         f"  GCS link: every vehicle -> udp {args.gcs_host}:{args.gcs_port} (QGroundControl listens there)",
         f"  local ports of vehicle 0: GCS link {gcs_local}, offboard link {api_local}"
         + ("" if args.no_payload else "; payload component 191 on both links"),
+        "  MAVLink 2 signing: " + ("on (only signed frames are obeyed)" if server.links[0].signing.active
+                                   else "off (a SETUP_SIGNING turns it on)"),
     ]
     shown = min(n, 3)
     for k in range(shown):

@@ -25,6 +25,8 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs.signing import SignedMAVLink, sign_frame
+
 from . import streams
 from . import telemetry as tm
 from .commands import CommandTable
@@ -36,6 +38,7 @@ from .payload import PayloadComponent
 from .physics import yaw_from_quat
 from .ports import API_PORT_BASE, GCS_PORT, api_port
 from .protocols import MissionService, ParamService
+from .signing import VehicleSigning
 from .vehicle import OffboardTarget, Outcome, Vehicle
 from .world import World
 
@@ -58,7 +61,8 @@ class Endpoint:
     PEER_TIMEOUT_S = 10.0
 
     def __init__(self, name: str, sysid: int, default_remote: tuple[str, int], bind_host: str,
-                 clock: Callable[[], float] = time.monotonic, bind_port: int = 0, mode: str = streams.GCS):
+                 clock: Callable[[], float] = time.monotonic, bind_port: int = 0, mode: str = streams.GCS,
+                 signing: M.MAVLinkSigning | None = None):
         self.name = name
         self.sysid = sysid
         self.mode = mode
@@ -75,9 +79,13 @@ class Endpoint:
         self.seen: set[tuple[int, int]] = set()  # (sysid, compid) heard here, for forwarding
         self._destinations: list[tuple[str, int]] = [default_remote]
         self.clock = clock
-        self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        # One signing state for the link's encoders and parser (VehicleSigning.link_signing): what
+        # is sent is signed once the vehicle has a key, what arrives unsigned is then dropped.
+        self.signing = signing or M.MAVLinkSigning()
+        self.encoder = self._new_encoder(1)
         self._encoders = {1: self.encoder}
-        self.parser = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.parser = SignedMAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.parser.signing = self.signing
         self.parser.robust_parsing = True
         self._expected_length = self.parser.expected_length
         self.interval_s = {mid: 1.0 / hz for mid, (_n, hz) in STREAMS[mode].items()}
@@ -116,10 +124,15 @@ class Endpoint:
     def _refresh_destinations(self) -> None:
         self._destinations = [self.default_remote] + [a for a in self.peers if a != self.default_remote]
 
+    def _new_encoder(self, comp: int) -> M.MAVLink:
+        enc = M.MAVLink(None, srcSystem=self.sysid, srcComponent=comp)
+        enc.signing = self.signing
+        return enc
+
     def send(self, msg: M.MAVLink_message, comp: int = 1) -> None:
         enc = self._encoders.get(comp)
         if enc is None:
-            enc = self._encoders[comp] = M.MAVLink(None, srcSystem=self.sysid, srcComponent=comp)
+            enc = self._encoders[comp] = self._new_encoder(comp)
         buf = msg.pack(enc)
         enc.seq = (enc.seq + 1) % 256
         self.send_raw(buf)
@@ -128,6 +141,8 @@ class Endpoint:
         """A pre-packed autopilot payload (streams.HotPayloads), framed without pymavlink."""
         enc = self.encoder
         buf = streams.frame_v2(payload, msgid, streams.HOT[msgid], enc.seq, self.sysid, 1)
+        if self.signing.sign_outgoing:
+            buf = sign_frame(buf, streams.HOT[msgid], self.signing)
         enc.seq = (enc.seq + 1) % 256
         self.send_raw(buf)
 
@@ -162,10 +177,12 @@ class VehicleLink:
     """MAVLink front-end of one vehicle: dispatch table, streams and protocol services, and
     the vehicle's payload component (None when the payload runs as its own process)."""
 
-    def __init__(self, server: SimServer, vehicle: Vehicle, endpoints: list[Endpoint], payload: bool = True):
+    def __init__(self, server: SimServer, vehicle: Vehicle, endpoints: list[Endpoint], payload: bool = True,
+                 signing: VehicleSigning | None = None):
         self.server = server
         self.vehicle = vehicle
         self.endpoints = endpoints
+        self.signing = signing or VehicleSigning(vehicle.sysid)
         self.missions = MissionService(vehicle)
         self.params = ParamService(vehicle)
         self.payload = PayloadComponent(vehicle.sysid, vehicle.fleet.world, vehicle.fleet.rng) if payload else None
@@ -302,7 +319,10 @@ class VehicleLink:
 
     def _forward(self, ep: Endpoint, msg: M.MAVLink_message) -> None:
         """PX4 forwards between its links (-f) what is not for the autopilot alone, to a link
-        that has seen the target (heartbeats too: MAV_HB_FORW_EN defaults to 1)."""
+        that has seen the target (heartbeats too: MAV_HB_FORW_EN defaults to 1). SETUP_SIGNING
+        carries a key in clear and is never forwarded (MAVLink signing spec; PX4 likewise)."""
+        if msg.get_msgId() == M.MAVLINK_MSG_ID_SETUP_SIGNING:
+            return
         target_sys = getattr(msg, "target_system", 0)
         target_comp = getattr(msg, "target_component", 0)
         if target_sys == self.vehicle.sysid and target_comp == 1:
@@ -342,6 +362,11 @@ class VehicleLink:
         ep.ftp_target = self._requester(msg)
         for reply in ep.ftp.handle(msg.payload):
             ep.send(M.MAVLink_file_transfer_protocol_message(0, *ep.ftp_target, reply))
+
+    def _handle_SETUP_SIGNING(self, msg, ep: Endpoint) -> None:
+        # PX4 applies it when broadcast or addressed to the autopilot itself; it answers nothing.
+        if msg.target_component in (0, 1):
+            self.signing.setup(msg, armed=self.vehicle.armed)
 
     # commands
     def _handle_COMMAND_LONG(self, msg, ep: Endpoint) -> None:
@@ -484,6 +509,8 @@ class SimServer:
         local_port_base: tuple[int, int] = (0, 0),
         payload: bool = True,
         ftp_files: dict[str, bytes] | None = None,
+        signing_key: bytes | None = None,
+        signing_dir: str | None = None,
     ):
         self.fleet = fleet
         self.clock = clock or time.monotonic
@@ -504,13 +531,15 @@ class SimServer:
 
         try:
             for k, v in enumerate(fleet.vehicles):
+                # PX4's link ids are its MAVLink instances in px4-rc.mavlink's order: 0 GCS, 1 offboard.
+                signing = VehicleSigning(v.sysid, signing_key, signing_dir)
                 eps = [
                     Endpoint("api", v.sysid, (api_host, ports[k]), bind_host, self.clock, local(api_local, k),
-                             streams.ONBOARD),
+                             streams.ONBOARD, signing.link_signing(1)),
                     Endpoint("gcs", v.sysid, (gcs_host, gcs_port), bind_host, self.clock, local(gcs_local, k),
-                             streams.GCS),
+                             streams.GCS, signing.link_signing(0)),
                 ]
-                self.links.append(VehicleLink(self, v, eps, payload=payload))
+                self.links.append(VehicleLink(self, v, eps, payload=payload, signing=signing))
         except SimError:
             self.close()
             raise
