@@ -12,15 +12,19 @@ import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, FastAPI, Query, Request, Security, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi.security import HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from mission.plan import qgc_plan
-from mission.spec import MissionSpec
+from mission.spec import KINDS, MissionSpec
 
 from .auth import AuthError, Principal
+from .body_limit import DEFAULT_MAX_BODY_BYTES, BodyLimitMiddleware
+from .records import MISSION_STATUSES
+from .responses import COMMAND, MAX_ROW_ID, READ, MissionId, MissionRef, VehicleId, WatershedName, errors, media
 from .service import FLEET_ACTIONS, Service, ServiceError, ServiceSettings
 
 
@@ -28,7 +32,7 @@ class FleetCommand(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     action: Literal["arm", "disarm", "takeoff", "land", "rtl", "hold", "formation"]
-    vehicles: list[Annotated[int, Field(ge=1, le=250)]] = Field(..., min_length=1)
+    vehicles: list[Annotated[int, Field(ge=1, le=250)]] = Field(..., min_length=1, max_length=250)
     altitude_m: float | None = Field(None, ge=2.0, le=120.0, description="takeoff / formation altitude")
     shape: Literal["line", "wedge", "column", "circle", "grid"] = "wedge"
     spacing_m: float = Field(8.0, ge=3.0, le=50.0)
@@ -76,8 +80,13 @@ class MetricsMiddleware:
             self.metrics.latency.labels(path).observe(time.perf_counter() - t0)
 
 
-async def principal(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
-    return request.app.state.service.authenticate(authorization)
+# Declares the bearer scheme in OpenAPI; the header itself is read below, so a malformed one gets
+# its own message instead of HTTPBearer's generic 403.
+bearer = HTTPBearer(auto_error=False, description="an officer's token (`uavcluster officer add`)")
+
+
+async def principal(request: Request, _scheme: Annotated[object, Security(bearer)] = None) -> Principal:
+    return request.app.state.service.authenticate(request.headers.get("authorization"))
 
 
 async def commander(who: Annotated[Principal, Depends(principal)]) -> Principal:
@@ -90,7 +99,9 @@ Observer = Annotated[Principal, Depends(principal)]
 Commander = Annotated[Principal, Depends(commander)]
 
 
-def create_app(settings: ServiceSettings, service: Service | None = None) -> FastAPI:
+def create_app(settings: ServiceSettings, service: Service | None = None,
+               max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
+    """The app; a request body above max_body_bytes gets a 413 before it is parsed."""
     svc = service or Service(settings)
 
     @asynccontextmanager
@@ -119,6 +130,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         msg = _validation_message(exc)
         return JSONResponse({"detail": msg}, status_code=400 if msg.startswith("malformed JSON") else 422)
 
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=svc.metrics)
 
     v1 = APIRouter(prefix="/api/v1")
@@ -133,7 +145,8 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
                                       and v.home_lat_deg == v.home_lat_deg),
                 "missions_active": len(svc.running)}
 
-    @app.get("/metrics", tags=["system"])
+    @app.get("/metrics", tags=["system"], response_class=Response,
+             responses={**media("text/plain", "Prometheus exposition"), **errors(401)})
     async def metrics(_who: Observer) -> Response:
         now = svc.gcs.now()
         svc.metrics.vehicles.set(sum(1 for v in svc.gcs.vehicles() if now - v.last_heard_s < 3.0))
@@ -141,44 +154,50 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         return Response(svc.metrics.render(), media_type="text/plain; version=0.0.4")
 
     # -- missions ----------------------------------------------------------------------------------
-    @v1.post("/missions", status_code=201, tags=["missions"])
+    @v1.post("/missions", status_code=201, tags=["missions"], responses=errors(*COMMAND, 503))
     async def create_mission(spec: Annotated[MissionSpec, Field(discriminator="type")], who: Commander) -> dict:
         return svc.submit(spec, who, asyncio.get_running_loop().time())
 
-    @v1.get("/missions", tags=["missions"])
-    def list_missions(_who: Observer, status: str | None = None, type: str | None = None,
+    @v1.get("/missions", tags=["missions"], responses=errors(*READ))
+    def list_missions(_who: Observer, status: Literal[MISSION_STATUSES] | None = None,
+                      type: Literal[KINDS] | None = None,
                       limit: Annotated[int, Query(ge=1, le=500)] = 50,
-                      offset: Annotated[int, Query(ge=0)] = 0) -> list[dict]:
+                      offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0) -> list[dict]:
         return svc.list_missions(status, type, limit, offset)
 
-    @v1.get("/missions/{mission_id}", tags=["missions"])
-    def get_mission(mission_id: int, _who: Observer) -> dict:
+    @v1.get("/missions/{mission_id}", tags=["missions"], responses=errors(*READ, 404))
+    def get_mission(mission_id: MissionId, _who: Observer) -> dict:
         return svc.mission_dict(mission_id)
 
-    @v1.post("/missions/{mission_id}/abort", tags=["missions"])
-    async def abort_mission(mission_id: int, who: Commander) -> dict:
+    @v1.post("/missions/{mission_id}/abort", tags=["missions"], responses=errors(401, 403, 404, 409, 422))
+    async def abort_mission(mission_id: MissionId, who: Commander) -> dict:
         return await svc.abort(mission_id, who)
 
-    @v1.post("/missions/{mission_id}/resume", tags=["missions"])
-    async def resume_mission(mission_id: int, who: Commander) -> dict:
+    @v1.post("/missions/{mission_id}/resume", tags=["missions"], responses=errors(401, 403, 404, 409, 422, 503))
+    async def resume_mission(mission_id: MissionId, who: Commander) -> dict:
         return await svc.resume(mission_id, who, asyncio.get_running_loop().time())
 
-    @v1.get("/missions/{mission_id}/result", tags=["results"])
-    def mission_result(mission_id: int, _who: Observer) -> dict:
+    @v1.get("/missions/{mission_id}/result", tags=["results"], responses=errors(*READ, 404, 409))
+    def mission_result(mission_id: MissionId, _who: Observer) -> dict:
         return svc.result(mission_id)
 
-    @v1.get("/missions/{mission_id}/result/map.png", tags=["results"])
-    def mission_map(mission_id: int, _who: Observer) -> Response:
+    @v1.get("/missions/{mission_id}/result/map.png", tags=["results"], response_class=Response,
+            responses={**media("image/png", "the evaluated map", binary=True), **errors(*READ, 404, 409)})
+    def mission_map(mission_id: MissionId, _who: Observer) -> Response:
         media, data = svc.artifact(mission_id, "map.png")
         return Response(data, media_type=media)
 
-    @v1.get("/missions/{mission_id}/result.geojson", tags=["results"])
-    def mission_geojson(mission_id: int, _who: Observer) -> Response:
+    @v1.get("/missions/{mission_id}/result.geojson", tags=["results"], response_class=Response,
+            responses={**media("application/geo+json", "samples and the map as GeoJSON"),
+                       **errors(*READ, 404, 409)})
+    def mission_geojson(mission_id: MissionId, _who: Observer) -> Response:
         media, data = svc.artifact(mission_id, "result.geojson")
         return Response(data, media_type=media)
 
-    @v1.get("/missions/{mission_id}/plan", tags=["missions"])
-    def mission_plan(mission_id: int, _who: Observer, vehicle: int | None = None) -> Response:
+    @v1.get("/missions/{mission_id}/plan", tags=["missions"], response_class=JSONResponse,
+            responses=errors(*READ, 404))
+    def mission_plan(mission_id: MissionId, _who: Observer,
+                     vehicle: Annotated[int | None, Query(ge=1, le=255)] = None) -> Response:
         plan = svc.plan(mission_id)
         if vehicle is not None:
             if vehicle not in plan.sysids:
@@ -190,29 +209,31 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         body = {"mission": mission_id, "vehicles": {str(leg.sysid): qgc_plan(leg, plan.frame) for leg in plan.legs}}
         return JSONResponse(body)
 
-    @v1.get("/dust/comparison", tags=["results"])
-    async def dust_comparison(before: int, after: int, _who: Observer) -> dict:
+    @v1.get("/dust/comparison", tags=["results"], responses=errors(*READ, 404, 409))
+    async def dust_comparison(before: MissionRef, after: MissionRef, _who: Observer) -> dict:
         return (await svc.dust_comparison(before, after)).result
 
-    @v1.get("/dust/comparison.png", tags=["results"])
-    async def dust_comparison_png(before: int, after: int, _who: Observer) -> Response:
+    @v1.get("/dust/comparison.png", tags=["results"], response_class=Response,
+            responses={**media("image/png", "before, after and difference maps", binary=True),
+                       **errors(*READ, 404, 409)})
+    async def dust_comparison_png(before: MissionRef, after: MissionRef, _who: Observer) -> Response:
         media, data = (await svc.dust_comparison(before, after)).artifacts["map.png"]
         return Response(data, media_type=media)
 
-    @v1.get("/watersheds/{name}/evaluation", tags=["results"])
-    def watershed_evaluation(name: str, _who: Observer) -> dict:
+    @v1.get("/watersheds/{name}/evaluation", tags=["results"], responses=errors(*READ, 404))
+    def watershed_evaluation(name: WatershedName, _who: Observer) -> dict:
         return svc.watershed(name)
 
     # -- fleet -------------------------------------------------------------------------------------
-    @v1.get("/vehicles", tags=["fleet"])
+    @v1.get("/vehicles", tags=["fleet"], responses=errors(401))
     async def list_vehicles(_who: Observer) -> list[dict]:
         return svc.vehicles()
 
-    @v1.get("/vehicles/{vehicle_id}", tags=["fleet"])
-    async def get_vehicle(vehicle_id: int, _who: Observer) -> dict:
+    @v1.get("/vehicles/{vehicle_id}", tags=["fleet"], responses=errors(*READ, 404))
+    async def get_vehicle(vehicle_id: VehicleId, _who: Observer) -> dict:
         return svc.vehicle_snapshot(vehicle_id)
 
-    @v1.post("/fleet/commands", tags=["fleet"])
+    @v1.post("/fleet/commands", tags=["fleet"], responses=errors(*COMMAND, 404, 503))
     async def fleet_command(cmd: FleetCommand, who: Commander) -> dict[str, Any]:
         assert cmd.action in FLEET_ACTIONS
         params = cmd.model_dump(exclude={"action", "vehicles"})
@@ -221,7 +242,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None) -> Fas
         outcomes = await svc.fleet_command(cmd.action, cmd.vehicles, who, **params)
         return {"action": cmd.action, "outcomes": {str(s): o for s, o in outcomes.items()}}
 
-    @v1.get("/audit", tags=["system"])
+    @v1.get("/audit", tags=["system"], responses=errors(401, 403, 422))
     def audit(_who: Commander, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
         return svc.audit_log(limit)
 

@@ -15,9 +15,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .body_limit import DEFAULT_MAX_BODY_BYTES
 from .db import DEFAULT_DB_URL
 
 DEFAULT_PORT = 8000
+# Without --allow-vehicles, `serve` admits the cluster `make run` and the compose file start (ids
+# 1-5), never whatever ids datagrams claim; `up` admits exactly the fleet it launches.
+DEFAULT_ALLOWED_VEHICLES = "1-5"
 
 
 def _origin(text: str) -> tuple[float, float, float]:
@@ -26,6 +30,15 @@ def _origin(text: str) -> tuple[float, float, float]:
     except ValueError as exc:
         raise argparse.ArgumentTypeError("expected LAT,LON,ALT") from exc
     return lat, lon, alt
+
+
+def _vehicle_ids(text: str) -> frozenset[int]:
+    from gcs.trust import parse_vehicle_ids
+
+    try:
+        return parse_vehicle_ids(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,6 +57,12 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                         "checked against them and formations avoid them; world:demo takes a bundled world's")
     p.add_argument("--geofence", default=None, metavar="GEOJSON",
                    help="a Polygon (lon/lat) every mission must stay inside")
+    p.add_argument("--allow-vehicles", type=_vehicle_ids, default=None, metavar="IDS",
+                   help="system ids that may become vehicles, e.g. 1-250 or 1,2,5-8 (serve: "
+                        f"{DEFAULT_ALLOWED_VEHICLES}; up: 1..--vehicles); a frame from any other id is dropped "
+                        "and raises an alert")
+    p.add_argument("--max-body-bytes", type=int, default=DEFAULT_MAX_BODY_BYTES,
+                   help="request bodies above this get a 413 before they are parsed (default 1 MiB)")
     p.add_argument("--log-level", default="warning")
 
 
@@ -84,9 +103,10 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
         from mission.geo import parse_area
 
         parse_area(fence)  # a bad fence stops the service at start, not at the first mission
+    allowed = args.allow_vehicles or _vehicle_ids(DEFAULT_ALLOWED_VEHICLES)
     return ServiceSettings(db_url=args.db, gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
                            time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map,
-                           geofence=fence)
+                           geofence=fence, allowed_vehicles=allowed)
 
 
 def world_path(world: str) -> Path:
@@ -119,8 +139,8 @@ def _uvicorn(args: argparse.Namespace, settings) -> int:
     from .app import create_app
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
-                access_log=False)
+    uvicorn.run(create_app(settings, max_body_bytes=args.max_body_bytes), host=args.host, port=args.port,
+                log_level=args.log_level, access_log=False)
     return 0
 
 
@@ -167,6 +187,7 @@ def run_up(args: argparse.Namespace) -> int:
     from .db import make_engine, session_factory
 
     args.connect = args.connect or [f"udpin://0.0.0.0:{args.gcs_port}"]
+    args.allow_vehicles = args.allow_vehicles or frozenset(range(1, args.vehicles + 1))  # the emulator's ids
     if args.time_scale == 1.0 and args.speedup != 1.0:
         args.time_scale = args.speedup
     engine = make_engine(args.db)

@@ -10,11 +10,26 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-VehicleSelection = Annotated[int, Field(ge=1, le=250)] | list[Annotated[int, Field(ge=1, le=250)]]
+VehicleSelection = Annotated[int, Field(ge=1, le=250)] | Annotated[list[Annotated[int, Field(ge=1, le=250)]],
+                                                                    Field(max_length=250)]
+
+
+def _type_required(schema: dict[str, Any]) -> None:
+    # `type` has a default for Python callers, but the API tells the kinds apart by it (a
+    # discriminated union), so the published schema must require it.
+    required = schema.setdefault("required", [])
+    if "type" not in required:
+        required.append("type")
+
+
+def _patrol_schema(schema: dict[str, Any]) -> None:
+    _type_required(schema)
+    # exactly one of area / route, as the model validator checks (an explicit null counts as absent)
+    schema["oneOf"] = [{"required": [key], "properties": {key: {"type": "object"}}} for key in ("area", "route")]
 
 
 class MissionBase(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_type_required)
 
     name: str = Field("", max_length=120, description="free text shown in listings")
     vehicles: VehicleSelection = Field(
@@ -33,6 +48,8 @@ class MissionBase(BaseModel):
 
 
 class PatrolSpec(MissionBase):
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_patrol_schema)
+
     type: Literal["patrol"] = "patrol"
     area: dict[str, Any] | None = Field(None, description="GeoJSON Polygon (lon/lat) whose perimeter is patrolled")
     route: dict[str, Any] | None = Field(None, description="GeoJSON LineString (lon/lat) patrolled back and forth")
@@ -58,7 +75,8 @@ class DustSpec(MissionBase):
     phase: Literal["before", "after"] = "before"
     spacing_m: float = Field(25.0, ge=5.0, le=200.0, description="distance between survey lines")
     cell_m: float = Field(10.0, ge=2.0, le=100.0, description="grid cell of the evaluated map")
-    compare_with: int | None = Field(None, description="id of the 'before' survey this 'after' survey compares to")
+    compare_with: int | None = Field(None, ge=1, le=2**31 - 1,
+                                     description="id of the 'before' survey this 'after' survey compares to")
 
 
 class WaterSpec(MissionBase):
