@@ -22,6 +22,7 @@ BENCHMARKS = {
     "api": ("bench.bench_api", "reads and mission submissions against the running stack"),
     "fidelity": ("bench.bench_fidelity", "emulator against PX4 SIH: takeoff, offboard step, RTL figures"),
     "qp": ("bench.bench_qp", "QP backends (OSQP, DAQP, PIQP) on QPs recorded from the campaign's MPC"),
+    "faults": ("bench.bench_faults", "fault campaign: service kills, forged MAVLink, CPU starvation"),
 }
 
 
