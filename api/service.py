@@ -270,13 +270,16 @@ class Service:
 
         with self.sessions() as s:
             last = s.scalar(select(func.max(Sample.time_s)).where(Sample.mission_id == mission_id))
+            sampled = s.execute(select(Sample.vehicle_id, Sample.site_id).distinct()
+                                .where(Sample.mission_id == mission_id, Sample.site_id.is_not(None))).all()
         executor = MissionExecutor(self.gcs, plan, recorder, time_scale=self.settings.time_scale,
                                    time_offset_s=0.0 if last is None else float(last) + 1.0,
                                    phase=getattr(spec, "phase", None), period=getattr(spec, "period", None),
                                    resume_from=resume_from, on_flying=on_flying, obstacles=self.limits().obstacles,
                                    safe_return_alt_m=self.safe_return_alt_m(),
                                    on_alert=lambda alarm: self.alert(mission_id, alarm.sysid, alarm.kind,
-                                                                     alarm.message))
+                                                                     alarm.message),
+                                   sampled_sites=[(int(v), int(site)) for v, site in sampled])
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
         run.task = asyncio.create_task(self._run(run, plan))

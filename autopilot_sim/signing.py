@@ -14,9 +14,10 @@ is the switch):
   timestamp are stored like PX4's /mavlink/mavlink-signing-key.bin (32-byte key, then the
   timestamp, little-endian), in DIR/<sysid>/ when the emulator has a --signing-dir.
 
-The outgoing timestamp starts at the later of the stored one and wall time (PX4's signing
+Outgoing stamps are never below the stored timestamp and follow wall time (PX4's signing
 storage reconciles the stored value with its current time), so a GCS that seeds its own from
-wall time accepts the vehicle's new streams.
+wall time accepts the vehicle's new streams, and a restarted emulator's frames are newer than
+its last ones.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ class VehicleSigning:
             stored_key, stored_stamp = key, max(stored_stamp, timestamp_now())
             self._store(key, stored_stamp)
         self.key = stored_key
-        self._initial_stamp = max(stored_stamp, timestamp_now())
+        self._initial_stamp = stored_stamp
         self.streams: dict[tuple[int, int, int], int] = {}
         self._links: list[M.MAVLinkSigning] = []
         self.setups_accepted = 0

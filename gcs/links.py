@@ -17,7 +17,6 @@ import logging
 import os
 import re
 import socket
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,6 +25,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .errors import LinkError  # noqa: E402
+from .signing import SigningError, new_parser, new_signing  # noqa: E402
 
 M = mavlink
 log = logging.getLogger("gcs.links")
@@ -118,13 +118,14 @@ class MavlinkLink:
         self._transport: asyncio.DatagramTransport | None = None
         self._serial = None
         self._serial_task: asyncio.Task | None = None
-        if self.signing_key is not None:
-            if len(self.signing_key) != 32:
-                raise LinkError("a MAVLink 2 signing key has 32 bytes")
-            self._encoder.signing.secret_key = self.signing_key
-            self._encoder.signing.link_id = self.link_id
-            self._encoder.signing.sign_outgoing = True
-            self._encoder.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        # One signing state for the whole link, as the C library keeps one per channel: every
+        # sender's parser shares its replay table and its wall-clock timestamp, so a signed frame
+        # replayed from a new port, or an old one (a new stream more than a minute behind), is refused.
+        try:
+            self.signing = new_signing(self.signing_key, self.link_id)
+        except SigningError as exc:
+            raise LinkError(str(exc)) from exc
+        self._encoder.signing = self.signing
 
     # -- opening -------------------------------------------------------------------------------
     async def open(self) -> None:
@@ -191,11 +192,7 @@ class MavlinkLink:
         self.bytes_in += len(data)
         parser = self._parsers.get(addr)
         if parser is None:
-            parser = M.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
-            parser.robust_parsing = True
-            if self.signing_key is not None:
-                parser.signing.secret_key = self.signing_key
-                parser.signing.allow_unsigned_callback = None
+            parser = new_parser(GCS_SYSID, GCS_COMPID, self.signing)
             self._parsers[addr] = parser
         try:
             msgs = parser.parse_buffer(data) or []

@@ -104,12 +104,31 @@ def load_or_create_key_file(path: str | Path) -> bytes:
     return key
 
 
-def new_signing(key: bytes | None, link_id: int, timestamp: int | None = None) -> M.MAVLinkSigning:
+class ClockSigning(M.MAVLinkSigning):
+    """pymavlink's signing state with a wall clock under its timestamp: each frame is stamped
+    with the later of now and the last stamp + 1. The C library's counter instead runs ahead of
+    real time by one unit per frame (5 ms a second at 500 frames/s); a restarted sender seeding
+    from wall time would then be refused as a replay until the clock caught up."""
+
+    def __init__(self) -> None:
+        self._floor = 0
+        super().__init__()
+
+    @property
+    def timestamp(self) -> int:
+        return max(self._floor, timestamp_now())
+
+    @timestamp.setter
+    def timestamp(self, value: int) -> None:
+        self._floor = value
+
+
+def new_signing(key: bytes | None, link_id: int, timestamp: int = 0) -> ClockSigning:
     """One link's signing state, shared by its encoders and parsers (the C library keeps one per
-    channel): outgoing frames are signed when a key is set; the timestamp starts at wall time."""
-    s = M.MAVLinkSigning()
+    channel): outgoing frames are signed when a key is set; stamps never go below `timestamp`."""
+    s = ClockSigning()
     s.link_id = link_id & 0xFF
-    s.timestamp = timestamp_now() if timestamp is None else timestamp
+    s.timestamp = timestamp
     set_key(s, key)
     return s
 
@@ -142,7 +161,8 @@ class SignedMAVLink(M.MAVLink):
         elif stamp <= last:
             return False  # a replay, or a frame older than one already accepted
         s.stream_timestamps[stream] = stamp
-        s.timestamp = max(s.timestamp, stamp)
+        # The C library also moves its own timestamp up to the peer's, for systems without a
+        # clock; ours is a wall clock, and following a peer would carry its drift into our frames.
         return True
 
 

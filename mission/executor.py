@@ -18,7 +18,7 @@ import asyncio
 import contextlib
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -73,7 +73,8 @@ class MissionExecutor:
                  phase: str | None = None, period: str | None = None,
                  resume_from: dict[str, int] | None = None, on_flying: Callable[[], None] | None = None,
                  obstacles: Obstacles | None = None, time_offset_s: float = 0.0, safe_return_alt_m: float = 0.0,
-                 on_alert: Callable[[Alarm], None] | None = None):
+                 on_alert: Callable[[Alarm], None] | None = None,
+                 sampled_sites: Iterable[tuple[int, int]] = ()):
         self.gcs, self.plan, self.recorder = gcs, plan, recorder
         self.frame: FleetFrame = plan.frame
         self.time_scale = max(time_scale, 1e-3)
@@ -85,7 +86,10 @@ class MissionExecutor:
         self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
-        self._sampled: set[tuple[int, int]] = set()  # (vehicle, site) whose readings are stored in this run
+        # (vehicle, site) whose readings are stored: by this run, or (sampled_sites) by the run a
+        # resume continues. A resumed vehicle re-flies from its last recorded item, which may be a site
+        # it had already sampled: its second reading would be a duplicate.
+        self._sampled: set[tuple[int, int]] = {(int(v), int(site)) for v, site in sampled_sites}
         self._site_items: dict[int, set[int]] = {}  # vehicle -> indices of its site hovers (NAV_LOITER_TIME)
         self._on_item: dict[int, tuple[int, float]] = {}  # vehicle -> (current item, GCS time it began)
         self._item_to_wp: dict[int, list[int]] = {}

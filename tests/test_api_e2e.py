@@ -7,6 +7,7 @@ file order and each leaves the fleet landed and idle for the next.
 from __future__ import annotations
 
 import json
+import signal
 
 import httpx
 import pytest
@@ -181,7 +182,7 @@ def test_restart_mid_mission_loses_nothing(stack):
     # Stop the service once the first site's sample is stored, while the vehicle is still flying.
     wait_until(lambda: c.get(f"/missions/{mid}").json()["samples"] >= 5, 120, 0.2, "first sample stored")
     stored = c.get(f"/missions/{mid}").json()
-    stack.service.stop()
+    stack.service.stop(signal.SIGKILL)  # no shutdown handler: what was flushed is all there is
     stack.service.start(3)
     c = stack.client(stack.commander)
     m = c.get(f"/missions/{mid}").json()
@@ -193,6 +194,9 @@ def test_restart_mid_mission_loses_nothing(stack):
     m = stack.wait_mission(c, mid, ("done", "failed"), 240)
     assert m["status"] == "done", m["message"]
     assert c.get(f"/missions/{mid}/result").json()["sites_sampled"] == [9, 10, 11]
+    # One reading of each of the five indicators per site: the site the vehicle re-flew after the
+    # resume (its hover was not yet recorded as reached) is not stored twice.
+    assert m["samples"] == 3 * 5
     stack.wait_idle(c)
 
 

@@ -15,6 +15,7 @@ from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from gcs.links import MavlinkLink
 from gcs.obstacle_map import load_geojson
+from gcs.signing import timestamp_now
 
 KEY = bytes(range(32))
 
@@ -25,7 +26,7 @@ def _vehicle_heartbeats(port: int, sysid: int, key: bytes | None, count: int = 5
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True
-        mav.signing.timestamp = 1
+        mav.signing.timestamp = timestamp_now()  # a stream more than a minute old is refused
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sent = 0
     try:
