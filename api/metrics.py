@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily
+from prometheus_client.registry import Collector
 
 
 class Metrics:
@@ -20,5 +22,27 @@ class Metrics:
         self.vehicles = Gauge("uavc_vehicles_connected", "vehicles heard in the last 3 s", registry=r)
         self.missions_active = Gauge("uavc_missions_active", "missions in flight", registry=r)
 
+    def track_mavlink(self, gcs) -> None:
+        """Export the ground station's MAVLink drop counters (read at each scrape)."""
+        self.registry.register(_MavlinkDrops(gcs))
+
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+class _MavlinkDrops(Collector):
+    """uavc_mavlink_dropped_total{reason, message}: frames the GCS did not believe (gcs.trust,
+    gcs.state), and reason="bad_frame" for what no parser could read (corrupt, bad CRC or
+    signature) per link."""
+
+    def __init__(self, gcs) -> None:
+        self.gcs = gcs
+
+    def collect(self):
+        family = CounterMetricFamily("uavc_mavlink_dropped", "MAVLink frames dropped by the GCS",
+                                     labels=["reason", "message"])
+        for (reason, message), n in sorted(self.gcs.trust.dropped.items()):
+            family.add_metric([reason, message], n)
+        bad = sum(link.bad_frames for link in self.gcs.links)
+        family.add_metric(["bad_frame", ""], bad)
+        yield family

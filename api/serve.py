@@ -57,6 +57,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                         "checked against them and formations avoid them; world:demo takes a bundled world's")
     p.add_argument("--geofence", default=None, metavar="GEOJSON",
                    help="a Polygon (lon/lat) every mission must stay inside")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (created with mode 0600 if missing): the GCS signs what it sends and "
+                        "believes only frames signed with it; `uavcluster gcs signing setup` gives it to vehicles")
     p.add_argument("--allow-vehicles", type=_vehicle_ids, default=None, metavar="IDS",
                    help="system ids that may become vehicles, e.g. 1-250 or 1,2,5-8 (serve: "
                         f"{DEFAULT_ALLOWED_VEHICLES}; up: 1..--vehicles); a frame from any other id is dropped "
@@ -104,9 +107,18 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
 
         parse_area(fence)  # a bad fence stops the service at start, not at the first mission
     allowed = args.allow_vehicles or _vehicle_ids(DEFAULT_ALLOWED_VEHICLES)
-    return ServiceSettings(db_url=args.db, gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
+    return ServiceSettings(db_url=args.db, signing_key=signing_key(args), gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
                            time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map,
                            geofence=fence, allowed_vehicles=allowed)
+
+
+def signing_key(args: argparse.Namespace) -> bytes | None:
+    """The key of --signing-key-file, created on first use; None without the flag."""
+    if not getattr(args, "signing_key_file", None):
+        return None
+    from gcs.signing import load_or_create_key_file
+
+    return load_or_create_key_file(args.signing_key_file)
 
 
 def world_path(world: str) -> Path:
@@ -190,6 +202,11 @@ def run_up(args: argparse.Namespace) -> int:
     args.allow_vehicles = args.allow_vehicles or frozenset(range(1, args.vehicles + 1))  # the emulator's ids
     if args.time_scale == 1.0 and args.speedup != 1.0:
         args.time_scale = args.speedup
+    try:
+        key = signing_key(args)  # before the emulator starts: it reads the same file
+    except ValueError as exc:
+        print(f"uavcluster up: {exc}", file=sys.stderr)
+        return 2
     engine = make_engine(args.db)
     with session_factory(engine)() as s:
         token = add_officer(s, args.officer, "commander")
@@ -197,6 +214,8 @@ def run_up(args: argparse.Namespace) -> int:
     sim_cmd = [sys.executable, "-m", "autopilot_sim", "--vehicles", str(args.vehicles), "--world", args.world,
                "--speedup", str(args.speedup), "--gcs-port", str(args.gcs_port),
                "--param", f"BAT1_CAPACITY={args.battery_mah:g}", "--quiet"]
+    if key is not None:
+        sim_cmd += ["--signing-key", str(Path(args.signing_key_file).expanduser().resolve())]
     sim = subprocess.Popen(sim_cmd, cwd=Path(__file__).resolve().parent.parent)
     base = f"http://{args.host}:{args.port}"
     print(f"""

@@ -80,6 +80,7 @@ class ServiceSettings:
     geofence: dict | None = None  # GeoJSON Polygon (lon/lat): every mission stays inside it
 
 
+    allowed_vehicles: frozenset[int] | None = None  # system ids that may become vehicles (None: 1-254)
 @dataclass
 class RunningMission:
     mission_id: int
@@ -94,11 +95,14 @@ class Service:
         self.settings = settings
         self.engine = make_engine(settings.db_url)
         self.sessions = session_factory(self.engine)
-        self.gcs = gcs or GroundControl()
+        self.gcs = gcs or GroundControl(allowed_vehicles=settings.allowed_vehicles)
         self.metrics = Metrics()
         self.running: dict[int, RunningMission] = {}
         self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
         self._frame: FleetFrame | None = None
+        self.metrics.track_mavlink(self.gcs)
+        # A new system id, a forged sender or a moved vehicle is the officer's business too.
+        self.gcs.trust.alert_listeners.append(lambda sysid, kind, message: self.alert(None, sysid, kind, message))
         self._limits: MissionLimits | None = None
         self._evaluator: ProcessPoolExecutor | None = None
         self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)

@@ -1,7 +1,7 @@
 """`uavcluster gcs`: fly running vehicles from the shell.
 
   uavcluster gcs status    [--connect URL]
-  uavcluster gcs command   arm|disarm|takeoff|land|rtl|hold --vehicles 1,2,3 [--alt 10]
+  uavcluster gcs command   arm|disarm|takeoff|land|rtl|hold --vehicles 1,2,3 [--alt 10] [--allow-vehicles 1-5]
   uavcluster gcs formation [--vehicles 5] [--shape table1|wedge|line|column|circle|grid] [--spacing 8]
                            [--speed 3] [--heading 0] [--alt 15] [--duration 60] [--time-scale 1]
                            [--map obstacles.geojson] [--avoidance filter|mpc]
@@ -28,6 +28,7 @@ from .formation_flight import AVOIDANCE_MODES, FormationFlight, FormationPlan
 from .frames import FleetFrame
 from .ground_control import GroundControl
 from .obstacle_map import load_geojson
+from .trust import parse_vehicle_ids
 
 TABLE1_ANGLES = (0.0, math.pi / 6, math.pi / 9, -math.pi / 6, -math.pi / 9)
 
@@ -36,7 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["status", "command", "formation"])
     p.add_argument("verb", nargs="?", help="for `command`: arm, disarm, takeoff, land, rtl, hold")
     p.add_argument("--connect", default="udpin://0.0.0.0:14550", help="MAVLink URL (default udpin://0.0.0.0:14550)")
-    p.add_argument("--vehicles", default="5", help="a count (the first N heard) or a list of system ids: 1,2,3")
+    p.add_argument("--vehicles", default="5", help="a count (the first N heard) or a list of system ids: 1,2,5-8")
+    p.add_argument("--allow-vehicles", default=None, metavar="IDS",
+                   help="system ids that may become vehicles (default: the --vehicles list; with a count, any"
+                        " of 1-254, each bound to the sender it was first heard from)")
     p.add_argument("--shape", default="table1", choices=["table1", "wedge", "line", "column", "circle", "grid"])
     p.add_argument("--spacing", type=float, default=8.0, help="formation spacing [m]")
     p.add_argument("--speed", type=float, default=3.0, help="reference speed [m/s]")
@@ -64,9 +68,29 @@ def formation_for(shape: str, n: int, spacing: float) -> Formation:
     return make[shape](n, spacing)
 
 
+def _id_list(spec: str) -> list[int] | None:
+    """The --vehicles list (None for a count)."""
+    if spec.strip().isdigit():
+        return None
+    try:
+        return sorted(parse_vehicle_ids(spec))
+    except ValueError as exc:
+        raise GcsError(str(exc)) from exc
+
+
+def _allowed(args: argparse.Namespace) -> frozenset[int] | None:
+    if args.allow_vehicles is not None:
+        try:
+            return parse_vehicle_ids(args.allow_vehicles)
+        except ValueError as exc:
+            raise GcsError(str(exc)) from exc
+    ids = _id_list(args.vehicles)
+    return None if ids is None else frozenset(ids)
+
+
 async def _select(gcs: GroundControl, spec: str, timeout_s: float) -> list[int]:
-    if "," in spec or not spec.isdigit():
-        ids = [int(x) for x in spec.split(",") if x.strip()]
+    ids = _id_list(spec)
+    if ids is not None:
         await gcs.wait_for_vehicles(ids, timeout_s)
         return ids
     vs = await gcs.wait_for_vehicles(int(spec), timeout_s)
@@ -130,7 +154,7 @@ async def _restore_after_landing(gcs: GroundControl, ids: list[int], timeout_s: 
 
 
 async def _main(args: argparse.Namespace) -> int:
-    gcs = GroundControl()
+    gcs = GroundControl(allowed_vehicles=_allowed(args))
     await gcs.connect(args.connect, tlog_path=args.tlog)
     try:
         if args.action == "status":

@@ -28,6 +28,7 @@ from .parameters import AUTOPILOT, Parameters
 from .px4 import mode_numbers
 from .state import FleetState, VehicleState
 from .tlog import TlogWriter
+from .trust import SenderTrust
 from .upload_checks import check_items
 
 M = mavlink
@@ -93,7 +94,10 @@ class _Waiter:
 
 
 class GroundControl:
-    def __init__(self, heartbeat_hz: float = 1.0, clock: Callable[[], float] | None = None):
+    def __init__(self, heartbeat_hz: float = 1.0, clock: Callable[[], float] | None = None,
+                 allowed_vehicles: Iterable[int] | None = None):
+        """allowed_vehicles: the system ids that may become vehicles (None: any of 1-254, each still
+        bound to the sender it was first heard from; see gcs.trust)."""
         self._loop: asyncio.AbstractEventLoop | None = None
         self._clock = clock
         self.links: list[MavlinkLink] = []
@@ -105,6 +109,7 @@ class GroundControl:
         self.command_timeout_s = 1.0
         self.command_retries = 3
         self.mission_timeout_s = 1.5
+        self.trust = SenderTrust(self.now, allowed_vehicles)
         self.mission_retries = 5
         self.params = Parameters(self)
 
@@ -153,10 +158,17 @@ class GroundControl:
                 w.flush()
             await asyncio.sleep(1.0 / self._heartbeat_hz)
 
-    def _on_message(self, link: MavlinkLink, msg, addr) -> None:
-        self.state.handle(link.name, msg)
+    def _on_message(self, link: MavlinkLink, msg, addr) -> bool:
+        """One parsed frame from a link; False if it was dropped (counted in self.trust.dropped):
+        from a sender not believed for its system id, or with implausible values."""
+        if self.trust.admit(link.name, addr, msg) is not None:
+            return False
+        problem = self.state.handle(link.name, msg)
+        if problem is not None:
+            self.trust.drop(problem, msg)
+            return False
         if not self._waiters:
-            return
+            return True
         sysid, kind, compid = msg.get_srcSystem(), msg.get_type(), msg.get_srcComponent()
         for w in list(self._waiters):
             if w.future.done():
@@ -172,6 +184,7 @@ class GroundControl:
             for link in self.links:
                 if link.name == v.link:
                     return link
+        return True
         for link in self.links:
             if link.knows(sysid):
                 return link

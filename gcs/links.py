@@ -5,8 +5,13 @@
   serial:///dev/ttyUSB0:57600
 
 One link can carry many vehicles (told apart by system id); each sender address has its own
-parser so interleaved datagrams never mix. Sequence numbers per (system, component) give the
-packet loss. MAVLink 2 signing can be switched on per link.
+parser so interleaved datagrams never mix (at most MAX_SENDER_PARSERS, the least recently heard
+dropped first: a fuzzer may send from every port). Sequence numbers per (system, component)
+give the packet loss. MAVLink 2 signing can be switched on per link.
+
+The link's handler decides whether a frame is believed (gcs.trust, gcs.state) and returns False
+when not: only believed frames count in the loss statistics and make their sender the address
+commands for that system go to.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import logging
 import os
 import re
 import socket
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,6 +37,7 @@ M = mavlink
 log = logging.getLogger("gcs.links")
 GCS_SYSID = 255
 GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER
+MAX_SENDER_PARSERS = 256
 
 _URL = re.compile(r"^(?P<scheme>udpin|udpout|udp|serial)://(?P<rest>.*)$")
 
@@ -93,7 +100,7 @@ class SequenceStats:
         return self.lost / total if total else 0.0
 
 
-Handler = Callable[["MavlinkLink", M.MAVLink_message, tuple], None]
+Handler = Callable[["MavlinkLink", M.MAVLink_message, tuple], "bool | None"]  # False: not believed
 
 
 @dataclass
@@ -114,7 +121,7 @@ class MavlinkLink:
     def __post_init__(self) -> None:
         self.name = self.name or str(self.url)
         self._encoder = M.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
-        self._parsers: dict[tuple, M.MAVLink] = {}
+        self._parsers: OrderedDict[tuple, M.MAVLink] = OrderedDict()  # least recently heard first
         self._transport: asyncio.DatagramTransport | None = None
         self._serial = None
         self._serial_task: asyncio.Task | None = None
@@ -191,7 +198,11 @@ class MavlinkLink:
     def datagram(self, data: bytes, addr: tuple) -> None:
         self.bytes_in += len(data)
         parser = self._parsers.get(addr)
-        if parser is None:
+        if parser is not None:
+            self._parsers.move_to_end(addr)
+        else:
+            while len(self._parsers) >= MAX_SENDER_PARSERS:
+                self._parsers.popitem(last=False)
             parser = new_parser(GCS_SYSID, GCS_COMPID, self.signing)
             self._parsers[addr] = parser
         try:
@@ -199,6 +210,10 @@ class MavlinkLink:
         except Exception:
             self.bad_frames += 1
             return
+        if self.url.scheme != "serial" and parser.buf_len():
+            # A datagram carries whole frames: a truncated one must not swallow the sender's next.
+            _discard_partial_frame(parser)
+            self.bad_frames += 1
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self.bad_frames += 1
@@ -206,16 +221,18 @@ class MavlinkLink:
             if self.signing_key is not None and not msg.get_signed():
                 self.bad_frames += 1  # unsigned traffic on a signed link is refused
                 continue
-            sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-            self.stats.setdefault((sysid, compid), SequenceStats()).update(msg.get_seq())
-            if self.url.scheme == "udpin":
-                self.peers[sysid] = addr
             if self.tlog is not None:
                 self.tlog.write(msg.get_msgbuf())
             try:
-                self.on_message(self, msg, addr)
+                believed = self.on_message(self, msg, addr) is not False
             except Exception:
                 log.exception("handler failed on %s", msg.get_type())
+                continue
+            if believed:
+                sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+                self.stats.setdefault((sysid, compid), SequenceStats()).update(msg.get_seq())
+                if self.url.scheme == "udpin":
+                    self.peers[sysid] = addr
 
     def _address_for(self, sysid: int) -> tuple | None:
         return self.peers.get(sysid) or self.peers.get(0)
@@ -241,6 +258,14 @@ class MavlinkLink:
 
     def knows(self, sysid: int) -> bool:
         return sysid in self.peers or 0 in self.peers
+
+
+def _discard_partial_frame(parser: M.MAVLink) -> None:
+    """Forget the bytes pymavlink keeps for a frame still incomplete (its parser's own reset)."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = M.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
 
 
 class _Protocol(asyncio.DatagramProtocol):
