@@ -108,7 +108,7 @@ def mavlink_fuzz(workdir: Path, vehicles: int, speedup: float, datagrams: int, s
         corrupted = corrupted_fields(before, after)
         with stack.client() as c:
             metrics = c.get("/metrics").text if alive["service"] else ""
-        dropped = [line for line in metrics.splitlines() if line.startswith("uavcluster_mavlink_dropped")]
+        dropped = [line for line in metrics.splitlines() if line.startswith("uavc_mavlink_dropped")]
         run = fly(stack, "dust") if all(alive.values()) else MissionRun(None, "not flown")
         tracebacks = stack.sim.log().count("Traceback") + stack.service.log_path.read_text().count("Traceback")
         crashes = stack.emulator_crashes()
