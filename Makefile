@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed-stamp
 KERNEL_STAMP := $(VENV)/.kernel-stamp
 VEHICLES ?= 5
 SPEEDUP ?= 1
+# `make run SIGNING_KEY=~/.uavcluster/signing.key`: emulator and service share one MAVLink 2 key.
+SIGNING_KEY ?=
 
 .PHONY: run test test-px4 lint bench-sim clean
 
@@ -23,7 +25,8 @@ $(KERNEL_STAMP): $(STAMP) autopilot_sim/batch_kernel.py
 	@touch $(KERNEL_STAMP)
 
 run: $(KERNEL_STAMP)
-	$(VENV)/bin/uavcluster up --vehicles $(VEHICLES) --world demo --speedup $(SPEEDUP)
+	$(VENV)/bin/uavcluster up --vehicles $(VEHICLES) --world demo --speedup $(SPEEDUP) \
+		$(if $(SIGNING_KEY),--signing-key-file $(SIGNING_KEY))
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

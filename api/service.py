@@ -78,6 +78,7 @@ class ServiceSettings:
     limits: MissionLimits = field(default_factory=MissionLimits)
     obstacle_map: dict | None = None  # GeoJSON FeatureCollection (gcs.obstacle_map), checked and avoided
     geofence: dict | None = None  # GeoJSON Polygon (lon/lat): every mission stays inside it
+    signing_key: bytes | None = None  # MAVLink 2 key (gcs.signing): sent frames signed, only signed ones believed
 
 
     allowed_vehicles: frozenset[int] | None = None  # system ids that may become vehicles (None: 1-254)
@@ -119,7 +120,7 @@ class Service:
             self.gcs.params.load_journal((r.sysid, r.component, r.name, r.value, r.param_type)
                                          for r in s.scalars(select(ParamOriginal)).all())
         for k, url in enumerate(self.settings.gcs_urls):
-            await self.gcs.connect(url, name=f"link{k}")
+            await self.gcs.connect(url, name=f"link{k}", signing_key=self.settings.signing_key)
         for sysid in self.gcs.params.journaled_vehicles():  # a previous process left them changed
             self._restores[sysid] = asyncio.create_task(self._restore_vehicle(None, sysid, None))
         self._flusher = asyncio.create_task(self._flush_loop())

@@ -2,6 +2,7 @@
 
   uavcluster gcs status    [--connect URL]
   uavcluster gcs command   arm|disarm|takeoff|land|rtl|hold --vehicles 1,2,3 [--alt 10] [--allow-vehicles 1-5]
+  uavcluster gcs signing   setup --signing-key-file PATH [--vehicles 5]
   uavcluster gcs formation [--vehicles 5] [--shape table1|wedge|line|column|circle|grid] [--spacing 8]
                            [--speed 3] [--heading 0] [--alt 15] [--duration 60] [--time-scale 1]
                            [--map obstacles.geojson] [--avoidance filter|mpc]
@@ -9,6 +10,10 @@
 `formation` takes off every selected vehicle that is on the ground, flies the formation along a
 straight reference (heading in degrees, clockwise from north) and brings the cluster home with a
 layered RTL. It prints one JSON summary line at the end.
+
+With --signing-key-file every command is signed and only signed frames are believed; `signing
+setup` gives that key to vehicles that have none yet (gcs/signing_setup.py says why it is a
+command of its own).
 """
 
 from __future__ import annotations
@@ -28,14 +33,17 @@ from .formation_flight import AVOIDANCE_MODES, FormationFlight, FormationPlan
 from .frames import FleetFrame
 from .ground_control import GroundControl
 from .obstacle_map import load_geojson
+from .signing import SigningError, load_or_create_key_file
 from .trust import parse_vehicle_ids
 
 TABLE1_ANGLES = (0.0, math.pi / 6, math.pi / 9, -math.pi / 6, -math.pi / 9)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", choices=["status", "command", "formation"])
-    p.add_argument("verb", nargs="?", help="for `command`: arm, disarm, takeoff, land, rtl, hold")
+    p.add_argument("action", choices=["status", "command", "formation", "signing"])
+    p.add_argument("verb", nargs="?", help="for `command`: arm, disarm, takeoff, land, rtl, hold; for `signing`: setup")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (created with mode 0600 if missing), as `uavcluster serve` takes it")
     p.add_argument("--connect", default="udpin://0.0.0.0:14550", help="MAVLink URL (default udpin://0.0.0.0:14550)")
     p.add_argument("--vehicles", default="5", help="a count (the first N heard) or a list of system ids: 1,2,5-8")
     p.add_argument("--allow-vehicles", default=None, metavar="IDS",
@@ -153,9 +161,28 @@ async def _restore_after_landing(gcs: GroundControl, ids: list[int], timeout_s: 
     return not any(failed.values())
 
 
+async def _signing(args: argparse.Namespace, key: bytes | None) -> int:
+    from .signing_setup import provision
+
+    if args.verb != "setup" or key is None:
+        print("uavcluster gcs signing: say `setup --signing-key-file PATH`", file=sys.stderr)
+        return 2
+    ids = _id_list(args.vehicles)
+    done = await provision(args.connect, key, int(args.vehicles) if ids is None else ids, args.timeout,
+                           allowed_vehicles=_allowed(args))
+    print(json.dumps({"signing_set_up": done}))
+    return 0 if all(done.values()) else 1
+
+
 async def _main(args: argparse.Namespace) -> int:
+    try:
+        key = load_or_create_key_file(args.signing_key_file) if args.signing_key_file else None
+    except SigningError as exc:
+        raise GcsError(str(exc)) from exc
+    if args.action == "signing":
+        return await _signing(args, key)
     gcs = GroundControl(allowed_vehicles=_allowed(args))
-    await gcs.connect(args.connect, tlog_path=args.tlog)
+    await gcs.connect(args.connect, tlog_path=args.tlog, signing_key=key)
     try:
         if args.action == "status":
             await asyncio.sleep(2.0)

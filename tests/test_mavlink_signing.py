@@ -6,11 +6,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import secrets
 import socket
 import stat
+import subprocess
+import sys
 
+import httpx
 import pytest
 from pymavlink.dialects.v20 import common as m
 
@@ -27,7 +31,8 @@ from gcs.signing import (
     setup_signing_message,
     timestamp_now,
 )
-from tests.sitl import run_sim
+from tests.sitl import REPO, run_sim, wait_until
+from tests.stack import free_tcp_port, officer_token
 
 ACCEPTED = m.MAV_RESULT_ACCEPTED
 
@@ -125,6 +130,46 @@ def test_ground_control_with_the_key_commands_end_to_end_and_again_after_a_resta
         asyncio.run(asyncio.wait_for(_arm_and_disarm(url, key), 60))
         with pytest.raises(CommandError):  # without the key its commands are dropped
             asyncio.run(asyncio.wait_for(_arm_and_disarm(url, None), 60))
+
+
+def test_signing_setup_then_the_service_with_the_key_file_commands_the_vehicle(tmp_path):
+    key_file = tmp_path / "service.key"
+    db = f"sqlite:///{tmp_path / 'svc.db'}"
+    with run_sim(tmp_path, extra=["--signing-dir", str(tmp_path / "keys")]) as sim:
+        url = f"udpin://127.0.0.1:{sim.gcs_port}"
+        setup = subprocess.run([sys.executable, "-m", "api.cli", "gcs", "signing", "setup", "--signing-key-file",
+                                str(key_file), "--connect", url, "--vehicles", "1"],
+                               cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert setup.returncode == 0, setup.stderr
+        assert json.loads(setup.stdout.splitlines()[-1]) == {"signing_set_up": {"1": True}}
+        assert stat.S_IMODE(key_file.stat().st_mode) == 0o600
+        assert (tmp_path / "keys" / "1" / "mavlink-signing-key.bin").read_bytes()[:32] == parse_key(str(key_file))
+        token = officer_token(db, "alice", "commander")
+        port = free_tcp_port()
+        log = open(tmp_path / "service.log", "w")  # noqa: SIM115 - the process writes it until it stops
+        service = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--db", db,
+                                    "--connect", url, "--signing-key-file", str(key_file)],
+                                   cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        try:
+            base = f"http://127.0.0.1:{port}"
+
+            def ready():
+                assert service.poll() is None, (tmp_path / "service.log").read_text()[-3000:]
+                try:
+                    return httpx.get(f"{base}/healthz", timeout=2.0).json()["vehicles_ready"] >= 1
+                except httpx.HTTPError:
+                    return False
+
+            wait_until(ready, 60.0, 0.2, "the service hearing the signed vehicle")
+            with httpx.Client(base_url=base + "/api/v1", headers={"Authorization": f"Bearer {token}"},
+                              timeout=30.0) as api:
+                for action in ("arm", "disarm"):
+                    r = api.post("/fleet/commands", json={"action": action, "vehicles": [1]})
+                    assert r.status_code == 200 and r.json()["outcomes"]["1"]["ok"], r.text
+        finally:
+            service.terminate()
+            service.wait(timeout=20)
 
 
 # -- the ground station's link, in process -------------------------------------------------------
