@@ -193,13 +193,18 @@ def run_officer(args: argparse.Namespace) -> int:
     return 0
 
 
+def up_allowed_vehicles(args: argparse.Namespace) -> frozenset[int]:
+    """`up` admits the ids of the fleet it launches (the emulator numbers them 1..--vehicles)."""
+    return args.allow_vehicles or frozenset(range(1, args.vehicles + 1))
+
+
 def run_up(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     from .auth import add_officer
     from .db import make_engine, session_factory
 
     args.connect = args.connect or [f"udpin://0.0.0.0:{args.gcs_port}"]
-    args.allow_vehicles = args.allow_vehicles or frozenset(range(1, args.vehicles + 1))  # the emulator's ids
+    args.allow_vehicles = up_allowed_vehicles(args)
     if args.time_scale == 1.0 and args.speedup != 1.0:
         args.time_scale = args.speedup
     try:

@@ -192,7 +192,8 @@ def local_stack(vehicles: int = 5, speedup: float = 4.0, world: Path = DEMO_WORL
         sim = EmulatorProcess(vehicles, speedup, gcs_port, base, workdir / "sim.log", world)
         sim.start()
         cleanup.callback(sim.stop)
-        service = ServiceProcess(free_tcp_port(), db_url, gcs_port, speedup, workdir / "service.log")
+        service = ServiceProcess(free_tcp_port(), db_url, gcs_port, speedup, workdir / "service.log",
+                                 extra_args=["--allow-vehicles", f"1-{vehicles}"])  # exactly the emulated fleet
         service.start()
         # Registered after the emulator's callback, so it runs first: the service stops while its vehicles
         # still answer, as it would in operation.

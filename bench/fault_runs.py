@@ -78,7 +78,8 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
         sim = EmulatorProcess(vehicles, speedup, sim_target, base, workdir / "sim.log", DEMO_WORLD)
         sim.start()
         cleanup.callback(sim.stop)
-        service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log")
+        service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log",
+                                 extra_args=["--allow-vehicles", f"1-{vehicles}"])  # exactly the emulated fleet
         service.start()
         cleanup.callback(service.stop)
         service.wait_ready(vehicles, ready_timeout_s, {"emulator": sim})

@@ -398,3 +398,24 @@ def test_forged_and_corrupt_datagrams_leave_a_flying_fleet_unchanged(tmp_path):
     assert {"mavlink_foreign_sender", "mavlink_not_allowed"} <= r["alerts"]
     assert 'uavc_mavlink_dropped_total{message="HOME_POSITION",reason="foreign_sender"}' in r["metrics"]
     assert r["flew"]
+
+
+def test_serve_and_up_admit_a_configured_fleet_only(capsys):
+    import argparse
+
+    from api.serve import _settings, add_serve_arguments, add_up_arguments, up_allowed_vehicles
+
+    def settings(add, argv):
+        p = argparse.ArgumentParser()
+        add(p)
+        args = p.parse_args(argv)
+        if add is add_up_arguments:
+            args.allow_vehicles = up_allowed_vehicles(args)
+        return _settings(args, {"type": "FeatureCollection", "features": []}).allowed_vehicles
+
+    assert settings(add_serve_arguments, []) == frozenset(range(1, 6))
+    assert settings(add_serve_arguments, ["--allow-vehicles", "1-3,7"]) == frozenset({1, 2, 3, 7})
+    assert settings(add_up_arguments, ["--vehicles", "8"]) == frozenset(range(1, 9))
+    with pytest.raises(SystemExit):
+        settings(add_serve_arguments, ["--allow-vehicles", "0-3"])
+    assert "outside 1-254" in capsys.readouterr().err
