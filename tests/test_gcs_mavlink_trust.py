@@ -232,20 +232,22 @@ def test_a_vehicle_is_rebound_only_after_its_sender_fell_silent():
 async def _signed_session():
     gcs, link, feed, clock, alerts = await _gcs(allowed=(7,), key=KEY)
     try:
-        feed(REAL, 7, heartbeat("HOLD"), signed=True)
+        first = feed.frame(7, heartbeat("HOLD"), signed=True)
+        link.datagram(first, REAL)
         feed(FORGER, 7, heartbeat("RTL"))  # unsigned on a signed link: no parser accepts it
         unsigned = gcs.vehicle(7).mode
         feed(FORGER, 7, heartbeat("LAND"), signed=True)  # signed with the network's key: it moved
+        link.datagram(first, ("127.0.0.1", 40003))  # a recorded signed frame replayed from a new port
         return unsigned, gcs.vehicle(7).mode, link.peers[7], link.bad_frames
     finally:
         await gcs.close()
 
 
-def test_a_signed_frame_from_a_new_sender_moves_the_binding():
+def test_a_signed_frame_from_a_new_sender_moves_the_binding_a_replay_does_not():
     unsigned, signed, peer, bad = asyncio.run(_signed_session())
     assert unsigned == "HOLD"
-    assert (signed, peer) == ("LAND", FORGER)
-    assert bad == 1
+    assert (signed, peer) == ("LAND", FORGER)  # and the replay changed neither
+    assert bad == 2  # the unsigned frame and the replay
 
 
 async def _bounded_session():
