@@ -833,7 +833,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=50, help="rounds per generated scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="worker processes (the local pool, or a --dask local cluster)")
+    p.add_argument("--dask", metavar="SCHEDULER",
+                   help="run the scenes as Dask tasks: 'local' starts a LocalCluster of --workers processes, "
+                        "an address (tcp://HOST:8786) uses a running `dask scheduler` and its workers")
     p.add_argument("--scenario-file", help="read the scenes from this JSON file instead of generating them")
     p.add_argument("--write-scenario-file", help="write the scenes (generated or read) to this JSON file")
     p.add_argument("--time-limit", type=float, default=None, help="override time_limit_s (s)")
@@ -909,6 +913,38 @@ def plot(out: Path, summary: dict[str, dict]) -> list[Path]:
     return paths
 
 
+def run_on_dask(scheduler: str, jobs: list[tuple], workers: int, rounds: list[int],
+                progress: Callable[[int], None]) -> tuple[list[dict], int]:
+    """Every scene as one Dask task (a scene is one batch of its rounds, `--rounds` of them, 50 by default:
+    enough work per task that Dask's ~1 ms per task is noise), results in scene order. The rounds are
+    deterministic and batched exactly as in the process pool, so the JSON is the pool run's (but for the
+    timings). Returns the results and the number of workers that served them."""
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ScenarioError("--dask needs the 'distributed' package: pip install -e '.[dask]'") from None
+    with contextlib.ExitStack() as stack:
+        if scheduler == "local":
+            cluster = stack.enter_context(LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                                                       processes=True, dashboard_address=None))
+            client = stack.enter_context(Client(cluster))
+        else:
+            try:
+                client = stack.enter_context(Client(scheduler, timeout=10))
+            except OSError as exc:
+                raise ScenarioError(f"no Dask scheduler at {scheduler}: {exc}") from None
+        # pure=False: two scenes with equal parameters are still two tasks
+        n_workers = len(client.scheduler_info().get("workers", {}))
+        futures = client.map(simulate_scene, jobs, pure=False)
+        index = {f.key: k for k, f in enumerate(futures)}
+        results: list[dict | None] = [None] * len(jobs)
+        for fut in as_completed(futures):
+            k = index[fut.key]
+            results[k] = fut.result()
+            progress(rounds[k])
+    return [r for r in results if r is not None], n_workers
+
+
 def run(args: argparse.Namespace) -> int:
     methods = [m.strip() for m in str(args.methods).split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
@@ -935,15 +971,24 @@ def run(args: argparse.Namespace) -> int:
     # the JSON as its last line.
     bar = tqdm(total=sum(s.rounds for s in camp.scenes), desc="bench avoidance", unit="round", file=sys.stderr,
                disable=None)
-    results = []
+    results: list[dict] = []
     with bar, contextlib.ExitStack() as stack:
-        if workers == 1:
-            answers = map(simulate_scene, jobs)
+        if args.dask:
+            try:
+                results, workers = run_on_dask(str(args.dask), jobs, workers, [s.rounds for s in camp.scenes],
+                                               bar.update)
+            except ScenarioError as exc:
+                print(f"bench avoidance: {exc}")
+                return 2
         else:
-            answers = stack.enter_context(mp.get_context("fork").Pool(workers)).imap(simulate_scene, jobs, chunksize=1)
-        for scene, result in zip(camp.scenes, answers, strict=True):
-            results.append(result)
-            bar.update(scene.rounds)
+            if workers == 1:
+                answers = map(simulate_scene, jobs)
+            else:
+                answers = stack.enter_context(mp.get_context("fork").Pool(workers)).imap(simulate_scene, jobs,
+                                                                                         chunksize=1)
+            for scene, result in zip(camp.scenes, answers, strict=True):
+                results.append(result)
+                bar.update(scene.rounds)
     wall = time.perf_counter() - t0
     summary = summarise(methods, results)
     report: dict[str, Any] = {"scenes": len(camp.scenes), "rounds": int(sum(s.rounds for s in camp.scenes)),
