@@ -29,6 +29,7 @@ from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from fastcrc import crc16  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 M = mavlink
@@ -38,6 +39,8 @@ UNITS_PER_S = 100_000  # the signing timestamp's 10 µs units
 NEW_STREAM_WINDOW = 60 * UNITS_PER_S
 MAX_STREAMS = 16  # MAVLINK_MAX_SIGNING_STREAMS of the C library
 SIGNATURE_LEN = 13  # link id, 6-byte timestamp, 6-byte signature
+_CRC = struct.Struct("<H")
+_SIGNATURE_HEAD = struct.Struct("<BIH")  # link id, the 48-bit timestamp's low and high parts
 
 
 class SigningError(ValueError):
@@ -178,11 +181,11 @@ def sign_frame(frame: bytes, crc_extra: int, signing: M.MAVLinkSigning) -> bytes
     computed again, then link id, timestamp and signature follow (as pymavlink's pack does)."""
     body = bytearray(frame[:-2])
     body[2] |= M.MAVLINK_IFLAG_SIGNED
-    crc = M.x25crc(bytes(body[1:]) + bytes((crc_extra,))).crc
-    body += struct.pack("<H", crc)
-    body += struct.pack("<BQ", signing.link_id, signing.timestamp)[:7]
-    body += hashlib.sha256(signing.secret_key + bytes(body)).digest()[:6]
-    signing.timestamp += 1
+    body += _CRC.pack(crc16.mcrf4xx(bytes(body[1:]) + bytes((crc_extra,)), 0xFFFF))
+    stamp = signing.timestamp
+    body += _SIGNATURE_HEAD.pack(signing.link_id, stamp & 0xFFFFFFFF, stamp >> 32)
+    body += hashlib.sha256(signing.secret_key + body).digest()[:6]
+    signing.timestamp = stamp + 1
     return bytes(body)
 
 
