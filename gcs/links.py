@@ -31,7 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .errors import LinkError  # noqa: E402
-from .signing import SigningError, new_parser, new_signing  # noqa: E402
+from .signing import GCS_MAX_STREAMS, SigningError, new_parser, new_signing  # noqa: E402
 
 M = mavlink
 log = logging.getLogger("gcs.links")
@@ -129,7 +129,7 @@ class MavlinkLink:
         # sender's parser shares its replay table and its wall-clock timestamp, so a signed frame
         # replayed from a new port, or an old one (a new stream more than a minute behind), is refused.
         try:
-            self.signing = new_signing(self.signing_key, self.link_id)
+            self.signing = new_signing(self.signing_key, self.link_id, max_streams=GCS_MAX_STREAMS)
         except SigningError as exc:
             raise LinkError(str(exc)) from exc
         self._encoder.signing = self.signing

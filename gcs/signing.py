@@ -8,8 +8,10 @@ if its timestamp is at most one minute behind the receiver's own.
 
 pymavlink's own check records a stream's timestamp *before* it compares the signature, so one
 forged frame with a far-future timestamp would lock the real sender out; it also keeps no bound
-on the number of streams. SignedMAVLink checks the signature first and keeps at most
-MAX_STREAMS streams, like the C library (MAVLINK_MAX_SIGNING_STREAMS).
+on the number of streams. SignedMAVLink checks the signature first and keeps a bounded number
+of streams: MAX_STREAMS on a vehicle, like the C library (MAVLINK_MAX_SIGNING_STREAMS), and
+GCS_MAX_STREAMS on a ground-station link, which hears a stream per vehicle component (16 would
+shut out the ninth vehicle with a payload). Only frames signed with the key make a stream.
 
 The key file holds the key as 64 hex digits (what `uavcluster serve --signing-key-file` creates,
 mode 0600); 32 raw bytes and PX4's 40-byte record (key, then the little-endian timestamp:
@@ -38,6 +40,7 @@ EPOCH_2015_S = 1420070400
 UNITS_PER_S = 100_000  # the signing timestamp's 10 µs units
 NEW_STREAM_WINDOW = 60 * UNITS_PER_S
 MAX_STREAMS = 16  # MAVLINK_MAX_SIGNING_STREAMS of the C library
+GCS_MAX_STREAMS = 4 * 256
 SIGNATURE_LEN = 13  # link id, 6-byte timestamp, 6-byte signature
 _CRC = struct.Struct("<H")
 _SIGNATURE_HEAD = struct.Struct("<BIH")  # link id, the 48-bit timestamp's low and high parts
@@ -115,6 +118,7 @@ class ClockSigning(M.MAVLinkSigning):
 
     def __init__(self) -> None:
         self._floor = 0
+        self.max_streams = MAX_STREAMS
         super().__init__()
 
     @property
@@ -126,12 +130,14 @@ class ClockSigning(M.MAVLinkSigning):
         self._floor = value
 
 
-def new_signing(key: bytes | None, link_id: int, timestamp: int = 0) -> ClockSigning:
+def new_signing(key: bytes | None, link_id: int, timestamp: int = 0, max_streams: int = MAX_STREAMS
+                ) -> ClockSigning:
     """One link's signing state, shared by its encoders and parsers (the C library keeps one per
     channel): outgoing frames are signed when a key is set; stamps never go below `timestamp`."""
     s = ClockSigning()
     s.link_id = link_id & 0xFF
     s.timestamp = timestamp
+    s.max_streams = max_streams
     set_key(s, key)
     return s
 
@@ -159,7 +165,8 @@ class SignedMAVLink(M.MAVLink):
         stream = (link_id, srcSystem, srcComponent)
         last = s.stream_timestamps.get(stream)
         if last is None:
-            if len(s.stream_timestamps) >= MAX_STREAMS or stamp + NEW_STREAM_WINDOW < s.timestamp:
+            full = len(s.stream_timestamps) >= getattr(s, "max_streams", MAX_STREAMS)
+            if full or stamp + NEW_STREAM_WINDOW < s.timestamp:
                 return False
         elif stamp <= last:
             return False  # a replay, or a frame older than one already accepted

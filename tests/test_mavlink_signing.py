@@ -205,6 +205,18 @@ def test_a_signed_link_refuses_replays_from_any_port_stale_streams_and_forged_st
     assert link.bad_frames == 3
 
 
+def test_a_signed_link_hears_a_stream_per_vehicle_component_of_a_large_fleet(key):
+    link, got = _link(key)
+    now = timestamp_now()
+    for sysid in range(1, 41):  # 80 streams: the C library's 16 would shut out vehicle 9 onwards
+        for compid in (1, 191):
+            enc = m.MAVLink(None, sysid, compid)
+            enc.signing.secret_key, enc.signing.sign_outgoing, enc.signing.timestamp = key, True, now
+            hb = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 1, 0, 3, 3)
+            link.datagram(hb.pack(enc), ("127.0.0.1", 6000 + sysid))
+    assert len(got) == 80 and link.bad_frames == 0
+
+
 def test_key_files_are_created_private_and_read_in_every_documented_form(tmp_path, key):
     path = tmp_path / "gcs.key"
     created = load_or_create_key_file(path)
