@@ -130,6 +130,7 @@ CTRL_MARGIN_M = 0.8
 ROUND_SPACING_M = 1.0e4  # controllers see the rounds of a scene side by side, this far apart
 PHYSICS_HZ = 100.0  # see tests/test_batch_plant.py for the difference to 250 Hz
 FRAME_HZ = 50.0
+TASK_ROUNDS = 50  # rounds per Dask task (--dask)
 
 
 class ScenarioError(ValueError):
@@ -915,10 +916,11 @@ def plot(out: Path, summary: dict[str, dict]) -> list[Path]:
 
 def run_on_dask(scheduler: str, jobs: list[tuple], workers: int, rounds: list[int],
                 progress: Callable[[int], None]) -> tuple[list[dict], int]:
-    """Every scene as one Dask task (a scene is one batch of its rounds, `--rounds` of them, 50 by default:
-    enough work per task that Dask's ~1 ms per task is noise), results in scene order. The rounds are
-    deterministic and batched exactly as in the process pool, so the JSON is the pool run's (but for the
-    timings). Returns the results and the number of workers that served them."""
+    """The scenes as Dask tasks of about TASK_ROUNDS rounds each (consecutive scenes grouped until they
+    hold that many; a scene is never split, it is one batch of its rounds), so Dask's ~1 ms per task is
+    noise; results in scene order. The rounds are deterministic and each scene is batched exactly as in
+    the process pool, so the JSON is the pool run's (but for the timings). Returns the results and the
+    number of workers that served them."""
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -935,14 +937,24 @@ def run_on_dask(scheduler: str, jobs: list[tuple], workers: int, rounds: list[in
                 raise ScenarioError(f"no Dask scheduler at {scheduler}: {exc}") from None
         # pure=False: two scenes with equal parameters are still two tasks
         n_workers = len(client.scheduler_info().get("workers", {}))
-        futures = client.map(simulate_scene, jobs, pure=False)
-        index = {f.key: k for k, f in enumerate(futures)}
+        groups: list[list[int]] = [[]]
+        for k in range(len(rounds)):
+            if sum(rounds[i] for i in groups[-1]) >= TASK_ROUNDS:
+                groups.append([])
+            groups[-1].append(k)
+        futures = client.map(simulate_scenes, [[jobs[k] for k in g] for g in groups], pure=False)
+        index = {f.key: g for f, g in zip(futures, groups, strict=True)}
         results: list[dict | None] = [None] * len(jobs)
         for fut in as_completed(futures):
-            k = index[fut.key]
-            results[k] = fut.result()
-            progress(rounds[k])
+            for k, result in zip(index[fut.key], fut.result(), strict=True):
+                results[k] = result
+                progress(rounds[k])
     return [r for r in results if r is not None], n_workers
+
+
+def simulate_scenes(jobs: list[tuple]) -> list[dict]:
+    """One Dask task: several scenes one after the other."""
+    return [simulate_scene(job) for job in jobs]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ pytest.importorskip("distributed", reason="the 'distributed' package (pip instal
 
 TIMINGS = {"wall_s", "controller_s", "plant_s", "workers"}
 CAMPAIGN = ("--scenes", "2", "--rounds", "2", "--seed", "5", "--time-limit", "20",
-            "--methods", "dcbf_mpc_event,cbf_qp,none", "--workers", "2", "--json")
+            "--methods", "cbf_qp,apf,none", "--workers", "2", "--json")
 
 
 def _report(capsys: pytest.CaptureFixture[str], *extra: str) -> dict:
@@ -30,7 +30,8 @@ def _without_timings(x):
     return x
 
 
-def test_dask_local_cluster_reproduces_the_process_pool_report(capsys) -> None:
+def test_dask_local_cluster_reproduces_the_process_pool_report(capsys, monkeypatch) -> None:
+    monkeypatch.setattr(bench_avoidance, "TASK_ROUNDS", 2)  # one task per scene here: two tasks, two workers
     pool = _report(capsys)
     dask = _report(capsys, "--dask", "local")
     assert dask["workers"] == 2
