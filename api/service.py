@@ -28,13 +28,14 @@ from gcs.errors import GcsError
 from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl
 from gcs.obstacle_map import load_geojson
+from gcs.parameters import AUTOPILOT
 from mission import geo
 from mission.errors import MissionError, MissionValidationError
 from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
 from mission.executor import MissionExecutor
 from mission.plan import MissionPlan
 from mission.planner import FleetView, MissionLimits, plan_mission
-from mission.preflight import restore_vehicles
+from mission.preflight import PAYLOAD, restore_vehicles
 from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
 from .auth import Principal, authenticate, hash_token
@@ -58,6 +59,7 @@ ACTIVE = ("queued", "planning", "flying", "evaluating")
 FLUSH_PERIOD_S = 0.5
 TOKEN_CACHE_S = 5.0
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
+PARAM_LIST_POLL_S = 2.0  # how often newly heard vehicles are looked for, to fetch their parameter lists
 RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
 
 
@@ -79,9 +81,9 @@ class ServiceSettings:
     obstacle_map: dict | None = None  # GeoJSON FeatureCollection (gcs.obstacle_map), checked and avoided
     geofence: dict | None = None  # GeoJSON Polygon (lon/lat): every mission stays inside it
     signing_key: bytes | None = None  # MAVLink 2 key (gcs.signing): sent frames signed, only signed ones believed
-
-
     allowed_vehicles: frozenset[int] | None = None  # system ids that may become vehicles (None: 1-254)
+
+
 @dataclass
 class RunningMission:
     mission_id: int
@@ -98,16 +100,17 @@ class Service:
         self.sessions = session_factory(self.engine)
         self.gcs = gcs or GroundControl(allowed_vehicles=settings.allowed_vehicles)
         self.metrics = Metrics()
-        self.running: dict[int, RunningMission] = {}
-        self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
-        self._frame: FleetFrame | None = None
         self.metrics.track_mavlink(self.gcs)
         # A new system id, a forged sender or a moved vehicle is the officer's business too.
         self.gcs.trust.alert_listeners.append(lambda sysid, kind, message: self.alert(None, sysid, kind, message))
+        self.running: dict[int, RunningMission] = {}
+        self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
+        self._frame: FleetFrame | None = None
         self._limits: MissionLimits | None = None
         self._evaluator: ProcessPoolExecutor | None = None
         self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)
         self._flusher: asyncio.Task | None = None
+        self._param_lists: asyncio.Task | None = None
         self.alerts: deque[dict] = deque(maxlen=1000)  # watchdog alarms, newest last; `seq` orders them
         self._alert_seq = 0
         self._restores: dict[int, asyncio.Task] = {}  # sysid -> putting its fence and parameters back
@@ -124,6 +127,7 @@ class Service:
         for sysid in self.gcs.params.journaled_vehicles():  # a previous process left them changed
             self._restores[sysid] = asyncio.create_task(self._restore_vehicle(None, sysid, None))
         self._flusher = asyncio.create_task(self._flush_loop())
+        self._param_lists = asyncio.create_task(self._fetch_param_lists())
         # Start the evaluation worker now: spawning it imports numpy, scipy and matplotlib (seconds of
         # CPU), better before the first mission than in the middle of the traffic.
         await self._off_loop(warm_up)
@@ -138,10 +142,11 @@ class Service:
             if run.task:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await run.task
-        if self._flusher:
-            self._flusher.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._flusher
+        for task in (self._flusher, self._param_lists):
+            if task:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         self.flush()
         await self.gcs.close()
         if self._evaluator is not None:
@@ -311,8 +316,8 @@ class Service:
             self.flush()
             self._set_status(mid, "failed", message=str(exc), finished=True)
             self.metrics.missions_finished.labels(plan.kind, "failed").inc()
-            with contextlib.suppress(GcsError):
-                await self.gcs.cluster_rtl(run.sysids, min_alt_m=self.safe_return_alt_m())
+            with contextlib.suppress(GcsError):  # airborne ones home, the others disarmed where they stand
+                await run.executor.stand_down()
         except Exception as exc:  # a bug: keep the service up, say so in the mission
             log.exception("mission %s crashed", mid)
             self.flush()
@@ -433,6 +438,23 @@ class Service:
                     if rec.vehicle_progress:
                         m.vehicle_progress = dict(rec.vehicle_progress)
             s.commit()
+
+    async def _fetch_param_lists(self) -> None:
+        """Every vehicle's parameter lists (autopilot, payload) fetched once it is heard, as QGC does on
+        connect: a mission's first parameter write then waits for one exchange, not a whole list
+        streamed over a lossy link. A list that did not come whole is tried again."""
+        fetching: dict[tuple[int, int], asyncio.Task] = {}
+        while True:
+            now = self.gcs.now()
+            for v in self.gcs.vehicles():
+                for component in (AUTOPILOT, PAYLOAD):
+                    key = (v.sysid, component)
+                    task = fetching.get(key)
+                    if (self.gcs.params.listed(*key) or (task is not None and not task.done())
+                            or (component == PAYLOAD and not v.has_component(PAYLOAD, now))):
+                        continue
+                    fetching[key] = asyncio.create_task(self.gcs.params.fetch_list(*key))
+            await asyncio.sleep(PARAM_LIST_POLL_S)
 
     async def _flush_loop(self) -> None:
         while True:

@@ -37,6 +37,13 @@ FORCE_MAGIC = 21196
 # PX4 refuses to arm in these navigation states; the GCS switches to HOLD first.
 NO_ARM_MODES = frozenset({"RTL", "LAND", "PRECLAND"})
 ARM_SETTLE_S = 10.0  # how long an arm refused "for now" is retried
+# Every one-shot exchange (command, parameter, mission transfer step) is resent until answered.
+# A lossy link drops a round trip with 1-(1-p)^2: 51 % at 30 % loss each way, so one attempt in
+# two fails and 15 attempts all fail with 0.51^15 = 4e-5. Each attempt waits a little longer
+# than a radio link's round trip (0-100 ms of jitter each way here, PX4 SITL answers within a
+# frame); a late answer still completes the exchange, and resends are idempotent on PX4.
+EXCHANGE_TIMEOUT_S = 0.35
+EXCHANGE_ATTEMPTS = 15
 
 
 def rtl_layer_m(k: int, base_alt_m: float, layer_m: float = 5.0) -> float:
@@ -102,15 +109,15 @@ class GroundControl:
         self._clock = clock
         self.links: list[MavlinkLink] = []
         self.state = FleetState(self.now)
+        self.trust = SenderTrust(self.now, allowed_vehicles)
         self._waiters: list[_Waiter] = []
         self._heartbeat_hz = heartbeat_hz
         self._tasks: list[asyncio.Task] = []
         self._tlogs: list[TlogWriter] = []
-        self.command_timeout_s = 1.0
-        self.command_retries = 3
-        self.mission_timeout_s = 1.5
-        self.trust = SenderTrust(self.now, allowed_vehicles)
-        self.mission_retries = 5
+        self.command_timeout_s = EXCHANGE_TIMEOUT_S
+        self.command_retries = EXCHANGE_ATTEMPTS - 1
+        self.mission_timeout_s = EXCHANGE_TIMEOUT_S
+        self.mission_retries = EXCHANGE_ATTEMPTS - 1
         self.params = Parameters(self)
 
     def now(self) -> float:
@@ -177,6 +184,7 @@ class GroundControl:
                   and (w.component is None or w.component == compid) and (w.cond is None or w.cond(msg))):
                 w.future.set_result(msg)
                 self._waiters.remove(w)
+        return True
 
     def _link_for(self, sysid: int) -> MavlinkLink:
         v = self.state.vehicle(sysid)
@@ -184,7 +192,6 @@ class GroundControl:
             for link in self.links:
                 if link.name == v.link:
                     return link
-        return True
         for link in self.links:
             if link.knows(sysid):
                 return link
@@ -345,7 +352,16 @@ class GroundControl:
         if v is not None and not v.armed and v.mode != "HOLD":
             await self.set_mode(sysid, "HOLD")
         await self.arm(sysid)
-        return await self.takeoff(sysid, alt_m)
+        try:
+            return await self.takeoff(sysid, alt_m)
+        except CommandError as exc:
+            # A takeoff that needed many resends on a lossy link can arrive after COM_DISARM_PRFLT
+            # has disarmed the vehicle (10 s of vehicle time: 2.5 s of wall time at 4x): arm again,
+            # once. A vehicle that refuses for another reason refuses again and the error stands.
+            if exc.result not in (M.MAV_RESULT_DENIED, M.MAV_RESULT_TEMPORARILY_REJECTED):
+                raise
+            await self.arm(sysid)
+            return await self.takeoff(sysid, alt_m)
 
     async def land(self, sysid: int):
         return await self.command(sysid, M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
@@ -365,18 +381,17 @@ class GroundControl:
         return await self.command(sysid, M.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
 
     # -- parameters --------------------------------------------------------------------------------
-    async def get_param(self, sysid: int, name: str, timeout_s: float = 1.0, retries: int | None = None,
+    async def get_param(self, sysid: int, name: str, timeout_s: float | None = None, retries: int | None = None,
                         component: int = AUTOPILOT) -> float | int:
-        return await self.params.get(sysid, name, component, timeout_s,
-                                     self.command_retries if retries is None else retries)
+        return await self.params.get(sysid, name, component, timeout_s, retries)
 
     async def set_param(self, sysid: int, name: str, value: float | int, param_type: int | None = None,
-                        timeout_s: float = 1.0, retries: int | None = None, component: int = AUTOPILOT,
+                        timeout_s: float | None = None, retries: int | None = None, component: int = AUTOPILOT,
                         remember: bool = False) -> float | int:
-        """Set and confirm from the echo; refused for a parameter the component does not list.
-        remember: journal the old value so `restore_params` can put it back after the mission."""
-        return await self.params.set(sysid, name, value, component, param_type, remember, timeout_s,
-                                     self.command_retries if retries is None else retries)
+        """Set and confirm from the echo (resent until it comes, as QGC and MAVSDK do); refused for a
+        parameter the component does not list. remember: journal the old value so `restore_params`
+        can put it back after the mission."""
+        return await self.params.set(sysid, name, value, component, param_type, remember, timeout_s, retries)
 
     async def restore_params(self, sysid: int, component: int = AUTOPILOT) -> dict[str, str]:
         return await self.params.restore(sysid, component)
@@ -398,29 +413,43 @@ class GroundControl:
         last = M.MAVLink_mission_count_message(sysid, 1, len(items), mission_type)
         last_seq = -1
         retries = 0
-        while True:
-            fut = self.expect(sysid, request_types, for_us)
-            self.send(sysid, last)
-            try:
-                msg = await asyncio.wait_for(fut, self.mission_timeout_s)
-            except TimeoutError:
-                retries += 1
-                if retries > self.mission_retries:
-                    raise MissionTransferError(sysid, "upload", None) from None
-                continue
-            retries = 0
-            if msg.get_type() == "MISSION_ACK":
-                if msg.type != M.MAV_MISSION_ACCEPTED:
-                    detail = ""
-                    if 0 <= last_seq < len(items):
-                        entry = M.enums["MAV_CMD"].get(items[last_seq].command)
-                        detail = f"at item {last_seq} ({entry.name if entry else items[last_seq].command})"
-                    raise MissionTransferError(sysid, "upload", msg.type, detail)
-                return
-            if not 0 <= msg.seq < len(items):
-                raise MissionTransferError(sysid, "upload", M.MAV_MISSION_INVALID_SEQUENCE, f"asked for {msg.seq}")
-            last_seq = msg.seq
-            last = items[msg.seq].wire(msg.seq, sysid, mission_type)
+        fut = self.expect(sysid, request_types, for_us)
+        self.send(sysid, last)
+        try:
+            while True:
+                try:
+                    msg = await asyncio.wait_for(fut, self.mission_timeout_s)
+                except TimeoutError:
+                    retries += 1
+                    if retries > self.mission_retries:
+                        raise MissionTransferError(sysid, "upload", None) from None
+                    fut = self.expect(sysid, request_types, for_us)
+                    self.send(sysid, last)
+                    continue
+                fut = self.expect(sysid, request_types, for_us)
+                if msg.get_type() == "MISSION_ACK":
+                    if msg.type != M.MAV_MISSION_ACCEPTED:
+                        detail = ""
+                        if 0 <= last_seq < len(items):
+                            entry = M.enums["MAV_CMD"].get(items[last_seq].command)
+                            detail = f"at item {last_seq} ({entry.name if entry else items[last_seq].command})"
+                        raise MissionTransferError(sysid, "upload", msg.type, detail)
+                    return
+                if not 0 <= msg.seq < len(items):
+                    raise MissionTransferError(sysid, "upload", M.MAV_MISSION_INVALID_SEQUENCE,
+                                               f"asked for {msg.seq}")
+                if msg.seq < last_seq:
+                    # A late copy of a request already answered (PX4 re-requests on its own timer, and
+                    # a jittery link reorders): PX4 asks for items in order only, and ignores an item
+                    # it did not ask for, so answering it, or resending it later, would stall the
+                    # transfer until PX4's next re-request. Keep waiting for the item asked for now.
+                    continue
+                retries = 0
+                last_seq = msg.seq
+                last = items[msg.seq].wire(msg.seq, sysid, mission_type)
+                self.send(sysid, last)
+        finally:
+            fut.cancel()
 
     async def upload_fence(self, sysid: int, vertices_lat_lon: list[tuple[float, float]],
                            max_distance_m: float | None = None) -> None:

@@ -68,9 +68,15 @@ class Parameters:
         return sorted({s for (s, _c), names in self._journal.items() if names})
 
     # -- reading -----------------------------------------------------------------------------------
-    async def read(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float = 1.0,
-                   retries: int = 3):
+    def _policy(self, timeout_s: float | None, retries: int | None) -> tuple[float, int]:
+        """Per-attempt timeout and resends: the GCS's one policy for one-shot exchanges unless given."""
+        return (self.gcs.command_timeout_s if timeout_s is None else timeout_s,
+                self.gcs.command_retries if retries is None else retries)
+
+    async def read(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float | None = None,
+                   retries: int | None = None):
         """The PARAM_VALUE of one parameter (raises ParamError if it never answers)."""
+        timeout_s, retries = self._policy(timeout_s, retries)
         for _ in range(retries + 1):
             fut = self.gcs.expect(sysid, "PARAM_VALUE", lambda p: _name(p.param_id) == name, component=component)
             self.gcs.send(sysid, M.MAVLink_param_request_read_message(sysid, component, name.encode(), -1))
@@ -80,8 +86,8 @@ class Parameters:
                 continue
         raise ParamError(f"vehicle {sysid}: parameter {name} unknown or not answering")
 
-    async def get(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float = 1.0,
-                  retries: int = 3) -> float | int:
+    async def get(self, sysid: int, name: str, component: int = AUTOPILOT, timeout_s: float | None = None,
+                  retries: int | None = None) -> float | int:
         msg = await self.read(sysid, name, component, timeout_s, retries)
         return decode_param(msg.param_value, msg.param_type)
 
@@ -100,6 +106,19 @@ class Parameters:
                 self._list_tasks.pop(key, None)
         self._lists[key] = result
         return result
+
+    def listed(self, sysid: int, component: int = AUTOPILOT) -> bool:
+        """Whether the component's list is fetched (a set needs no list transfer first)."""
+        return (sysid, component) in self._lists
+
+    async def fetch_list(self, sysid: int, component: int = AUTOPILOT) -> bool:
+        """Fetch the list ahead of need; False (logged) if it did not come whole."""
+        try:
+            await self.names(sysid, component)
+            return True
+        except ParamError as exc:
+            log.info("%s; fetched again later", exc)
+            return False
 
     async def has(self, sysid: int, name: str, component: int = AUTOPILOT) -> bool:
         try:
@@ -147,10 +166,12 @@ class Parameters:
 
     # -- writing -----------------------------------------------------------------------------------
     async def set(self, sysid: int, name: str, value: float | int, component: int = AUTOPILOT,
-                  param_type: int | None = None, remember: bool = False, timeout_s: float = 1.0,
-                  retries: int = 3) -> float | int:
-        """Set and confirm from the echo. Refused (ParamError) if the component has no such parameter.
+                  param_type: int | None = None, remember: bool = False, timeout_s: float | None = None,
+                  retries: int | None = None) -> float | int:
+        """Set and confirm from the echo, resending the PARAM_SET until it comes (a repeated set of the
+        same value is harmless). Refused (ParamError) if the component has no such parameter.
         remember: journal the value found before the first change, for `restore`."""
+        timeout_s, retries = self._policy(timeout_s, retries)
         plist = await self.names(sysid, component)
         if name not in plist.types:
             raise ParamError(f"vehicle {sysid}: component {component} has no parameter {name}")

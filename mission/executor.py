@@ -180,7 +180,9 @@ class MissionExecutor:
         return out
 
     async def _upload_and_start(self, legs: list[VehicleLeg]) -> None:
-        async def one(leg: VehicleLeg) -> None:
+        """Every vehicle's mission is uploaded and accepted before any vehicle arms: a vehicle that
+        refuses its mission (or whose link gives up) fails the start with all of them on the ground."""
+        async def upload(leg: VehicleLeg) -> None:
             first = self.resume_from.get(leg.sysid, 0)
             here = self._position(leg.sysid)
             items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
@@ -188,15 +190,52 @@ class MissionExecutor:
             self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
             self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
             await self._accepted_by_autopilot(leg.sysid, len(items))
-            v = self.gcs.vehicle(leg.sysid)
-            if not v.armed:
+
+        async def start(leg: VehicleLeg) -> None:
+            if not self.gcs.vehicle(leg.sysid).armed:
                 await self.gcs.arm(leg.sysid)
             await self.gcs.set_mode(leg.sysid, "MISSION")
-        results = await asyncio.gather(*(one(leg) for leg in legs), return_exceptions=True)
+
+        await self._each(legs, upload, "could not start the mission")
+        await self._each(legs, start, "could not start the mission")
+
+    async def _each(self, legs: list[VehicleLeg], step, failure: str) -> None:
+        """step(leg) on every leg at once; MissionError naming every vehicle that failed."""
+        results = await asyncio.gather(*(step(leg) for leg in legs), return_exceptions=True)
         bad = {leg.sysid: str(r) for leg, r in zip(legs, results, strict=True) if isinstance(r, BaseException)}
         if bad:
             # The errors already name their vehicle ("vehicle 2: ..."): no second prefix.
-            raise MissionError(f"could not start the mission: {'; '.join(bad.values())}")
+            raise MissionError(f"{failure}: {'; '.join(bad.values())}")
+
+    async def stand_down(self, sysids: list[int] | None = None) -> dict[int, str]:
+        """After a failed or aborted start: a vehicle still on the ground is disarmed where it is (no
+        RTL, no takeoff: its battery stays as it was); those in the air come home on their cluster-RTL
+        layers. Returns sysid -> what could not be done."""
+        ids = list(self.plan.sysids if sysids is None else sysids)
+        problems: dict[int, str] = {}
+
+        async def settle(s: int) -> bool:
+            """True if the vehicle is on the ground and disarmed now."""
+            v = self.gcs.state.vehicle(s)
+            if v is None or v.in_air:
+                return False
+            if v.armed:
+                try:
+                    await self.gcs.disarm(s)
+                except GcsError as exc:  # PX4 refuses "not landed": it has left the ground, bring it home
+                    problems[s] = str(exc)
+                    return False
+            return True
+
+        grounded = await asyncio.gather(*(settle(s) for s in ids))
+        flying = [s for s, down in zip(ids, grounded, strict=True) if not down]
+        if flying:
+            for s, out in (await self.gcs.cluster_rtl(flying, min_alt_m=self.safe_return_alt_m)).items():
+                if out.ok:
+                    problems.pop(s, None)
+                else:
+                    problems[s] = out.error or "return refused"
+        return problems
 
     def _current_item(self, sysid: int) -> int | None:
         """The vehicle's current item of the mission uploaded here, or None while MISSION_CURRENT still
@@ -304,13 +343,25 @@ class MissionExecutor:
 
     async def _fly_legs(self) -> RunOutcome:
         await self._prepare()
+        self._log_stage("fences and parameters set")
         legs = [leg for leg in self.plan.legs if self.resume_from.get(leg.sysid, 0) < len(leg.waypoints_ne)]
         await self._upload_and_start(legs)
+        self._log_stage("missions uploaded, vehicles armed and in Mission mode")
         if self.on_flying:
             self.on_flying()
         return await self._watch_legs(legs)
 
+    def _log_stage(self, stage: str) -> None:
+        """How long the start has taken so far: on a lossy link, which step holds the first setpoint up."""
+        log.info("mission start: %s after %.2f s", stage, self.gcs.now() - self._t0)
+
     # -- patrol (formation flight) -------------------------------------------------------------------
+    async def _arm_for_takeoff(self, leg: VehicleLeg) -> None:
+        v = self.gcs.vehicle(leg.sysid)
+        if not v.armed and v.mode != "HOLD":  # as arm_and_takeoff: never arm in Mission mode
+            await self.gcs.set_mode(leg.sysid, "HOLD")
+        await self.gcs.arm(leg.sysid)
+
     def _route_reference(self, route: np.ndarray, alt_m: float, speed: float, start_s: float, wait_s: float):
         seg = np.diff(route, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
@@ -337,12 +388,16 @@ class MissionExecutor:
         speed = self.plan.legs[0].speed_mps
         await self._prepare()
         airborne = [s for s in ids if self.gcs.vehicle(s).in_air]
-        results = await asyncio.gather(*(self.gcs.arm_and_takeoff(leg.sysid, leg.transit_alt_m)
-                                         for leg in self.plan.legs if leg.sysid not in airborne),
-                                       return_exceptions=True)
-        bad = [str(r) for r in results if isinstance(r, BaseException)]
-        if bad:
-            raise MissionError(f"takeoff failed: {'; '.join(bad)}")
+        grounded = [leg for leg in self.plan.legs if leg.sysid not in airborne]
+        # Every vehicle armed before any takes off: one that refuses fails the start on the ground.
+        # arm_and_takeoff re-arms one that PX4 disarmed meanwhile (COM_DISARM_PRFLT); re-arming an
+        # armed vehicle is accepted and changes nothing.
+        self._log_stage("fences and parameters set")
+        await self._each(grounded, self._arm_for_takeoff, "arming failed")
+        self._log_stage("vehicles armed")
+        await self._each(grounded, lambda leg: self.gcs.arm_and_takeoff(leg.sysid, leg.transit_alt_m),
+                         "takeoff failed")
+        self._log_stage("takeoffs accepted")
         if self.on_flying:
             self.on_flying()
         loop = asyncio.get_running_loop()
@@ -416,9 +471,10 @@ class MissionExecutor:
         return await self.setup.restore(sysids, timeout_s)
 
     async def abort(self) -> None:
-        """Bring the cluster home on its altitude layers (the caller cancels run())."""
+        """Bring the cluster home on its altitude layers, disarm those still on the ground (the caller
+        cancels run())."""
         if self._flight is not None:
             self._flight.stop()
             with contextlib.suppress(GcsError):
                 await self._flight.disengage()
-        await self.gcs.cluster_rtl(self.plan.sysids, min_alt_m=self.safe_return_alt_m)
+        await self.stand_down()

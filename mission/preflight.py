@@ -80,8 +80,7 @@ class VehicleSetup:
         vertices = [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)]
         ceiling = self.ceiling_m()
 
-        async def one(leg: VehicleLeg) -> None:
-            s = leg.sysid
+        async def fence(s: int) -> None:
             if s not in self.owner_fences:
                 self.owner_fences[s] = await self.gcs.download_mission(s, M.MAV_MISSION_TYPE_FENCE)
             if not self.gcs.vehicle(s).in_air:
@@ -91,15 +90,18 @@ class VehicleSetup:
             await self.gcs.upload_fence(s, vertices, max_distance_m=self.extent_m(s))
             log.info("vehicle %d: mission fence of %d vertices uploaded (the vehicle had %d fence items)", s,
                      len(vertices), len(self.owner_fences[s]))
-            await self._set_if_listed(s, "GF_MAX_VER_DIST", float(ceiling))
-            await self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m))
-            await self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m))
-            await self._configure_payload(s, settings)
 
-        results = await asyncio.gather(*(one(leg) for leg in legs), return_exceptions=True)
-        bad = [r for r in results if isinstance(r, BaseException)]
-        if bad:
-            raise bad[0]
+        async def one(leg: VehicleLeg) -> None:
+            # The mission protocol is one transfer at a time, the parameter protocol is not: the
+            # parameters go beside the fence transfers, each its own exchange, so on a lossy link
+            # the slowest chain sets the time, not the sum of every round trip.
+            s = leg.sysid
+            await _all([fence(s), self._set_if_listed(s, "GF_MAX_VER_DIST", float(ceiling)),
+                        self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m)),
+                        self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m)),
+                        self._configure_payload(s, settings)])
+
+        await _all([one(leg) for leg in legs])
 
     async def _set_if_listed(self, sysid: int, name: str, value: float | int, component: int = 1) -> bool:
         if not await self.gcs.params.has(sysid, name, component):
@@ -116,11 +118,19 @@ class VehicleSetup:
         if not v.has_component(PAYLOAD, self.gcs.now()):
             log.warning("vehicle %d: no payload component heard; its sensor settings are left as they are", sysid)
             return
-        for name, value in wanted:
-            await self._set_if_listed(sysid, name, value, component=PAYLOAD)
+        await _all([self._set_if_listed(sysid, name, value, component=PAYLOAD) for name, value in wanted])
 
     async def restore(self, sysids: list[int], timeout_s: float) -> dict[int, str]:
         return await restore_vehicles(self.gcs, sysids, timeout_s, self.owner_fences)
+
+
+async def _all(steps) -> None:
+    """Every step run to its end at once (none is left half-done in the background); the first
+    failure is raised after all have finished."""
+    results = await asyncio.gather(*steps, return_exceptions=True)
+    bad = [r for r in results if isinstance(r, BaseException)]
+    if bad:
+        raise bad[0]
 
 
 async def restore_vehicles(gcs: GroundControl, sysids: list[int], timeout_s: float,

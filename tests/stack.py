@@ -11,7 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,6 +92,7 @@ class Stack:
     commander: str
     observer: str
     home: tuple[float, float, float]
+    relay: object | None = None  # the link_relay run_stack put between emulator and service
 
     def client(self, token: str | None = None) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -134,8 +135,17 @@ def world_home() -> tuple[float, float, float]:
     return h["lat_deg"], h["lon_deg"], h["alt_m"]
 
 
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @contextlib.contextmanager
-def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: str | None = None) -> Iterator[Stack]:
+def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: str | None = None,
+              link_relay: Callable[[int], contextlib.AbstractContextManager] | None = None) -> Iterator[Stack]:
+    """link_relay(service_gcs_port): a context manager whose value has `.port`, where the emulator's
+    GCS links send instead of the service (e.g. bench.lossy_relay.LossyRelay)."""
     db_url = db_url or f"sqlite:///{tmp_path / 'uavcluster.db'}"
     commander = officer_token(db_url, "alice", "commander")
     observer = officer_token(db_url, "bob", "observer")
@@ -144,11 +154,18 @@ def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: s
     # One wall second at any speedup (never less than the default).
     loss_timeout_s = max(1.0, speedup)
     extra = ["--world", str(WORLD), "--param", f"COM_OF_LOSS_T={loss_timeout_s:g}"]
-    with run_sim(tmp_path, vehicles, speedup, extra=extra) as sim:
-        service = Service(free_tcp_port(), db_url, sim.gcs_port, speedup, tmp_path / "service.log")
+    with contextlib.ExitStack() as running:
+        relay = service_gcs_port = None
+        if link_relay is not None:
+            service_gcs_port = free_udp_port()
+            relay = running.enter_context(link_relay(service_gcs_port))
+        sim = running.enter_context(run_sim(tmp_path, vehicles, speedup, extra=extra,
+                                            gcs_port=None if relay is None else relay.port))
+        service = Service(free_tcp_port(), db_url, service_gcs_port or sim.gcs_port, speedup,
+                          tmp_path / "service.log")
         try:
-            service.start(vehicles)
-            yield Stack(sim, service, commander, observer, world_home())
+            service.start(vehicles, timeout_s=60.0 if relay is None else 180.0)
+            yield Stack(sim, service, commander, observer, world_home(), relay)
         finally:
             service.stop()
 
