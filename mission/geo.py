@@ -29,6 +29,12 @@ from gcs.frames import FleetFrame
 from .errors import MissionValidationError
 
 SUPPORTED_GEOMETRIES = ("Polygon", "LineString", "Point", "MultiPoint")
+# Caps that bound what one request can cost, checked on the list lengths before any position is
+# parsed: a valid 10,000-vertex polygon took 7.7 s and 4 GB to plan. A 1,000-vertex outline traces
+# a 3 km area to better than 10 m, finer than any UAV flies it.
+MAX_VERTICES = 1000  # per Polygon (all its rings together) and per LineString
+MAX_POSITIONS = 1000  # sites: Points and MultiPoint positions of one GeoJSON, together
+MAX_RINGS = 50  # a Polygon's outer ring and holes
 _SAME_VERTEX_DEG = 1e-9  # positions closer than this (degrees, ~0.1 mm) count as the same vertex
 
 
@@ -55,6 +61,9 @@ def _geometries(obj: Any, where: str) -> list[tuple[str, Mapping[str, Any], Mapp
         features = obj.get("features")
         if not isinstance(features, list):
             raise MissionValidationError(f"{prefix}features: a FeatureCollection needs a 'features' array")
+        if len(features) > MAX_POSITIONS:
+            raise MissionValidationError(f"{prefix}features: {len(features)} features, above the limit of "
+                                         f"{MAX_POSITIONS}")
         out = []
         for k, feature in enumerate(features):
             path = f"{prefix}features[{k}]"
@@ -105,9 +114,11 @@ def _position(value: Any, where: str) -> tuple[float, float]:
     return lon, lat
 
 
-def _positions(value: Any, where: str, at_least: int, what: str) -> np.ndarray:
+def _positions(value: Any, where: str, at_least: int, what: str, at_most: int = MAX_VERTICES) -> np.ndarray:
     if not isinstance(value, Sequence) or isinstance(value, str):
         raise MissionValidationError(f"{where}: {what} must be an array of positions")
+    if len(value) > at_most:
+        raise MissionValidationError(f"{where}: {what} has {len(value)} positions, above the limit of {at_most}")
     pts = np.array([_position(p, f"{where}[{k}]") for k, p in enumerate(value)], dtype=float).reshape(-1, 2)
     if len(pts) < at_least:
         raise MissionValidationError(f"{where}: {what} needs at least {at_least} positions, got {len(pts)}")
@@ -124,6 +135,12 @@ def _polygon_lonlat(geometry: Mapping[str, Any], where: str) -> Polygon:
     where = f"{where}.coordinates" if where else "coordinates"
     if not isinstance(rings_json, Sequence) or isinstance(rings_json, str) or not rings_json:
         raise MissionValidationError(f"{where}: a Polygon is an array of linear rings (outer ring first)")
+    if len(rings_json) > MAX_RINGS:
+        raise MissionValidationError(f"{where}: the Polygon has {len(rings_json)} rings, above the limit of "
+                                     f"{MAX_RINGS}")
+    total = sum(len(r) for r in rings_json if isinstance(r, Sequence) and not isinstance(r, str))
+    if total > MAX_VERTICES:
+        raise MissionValidationError(f"{where}: the Polygon has {total} vertices, above the limit of {MAX_VERTICES}")
     rings = []
     for k, ring_json in enumerate(rings_json):
         ring = _positions(ring_json, f"{where}[{k}]", 4, "a linear ring")
@@ -189,16 +206,20 @@ def parse_sites(geojson: Mapping[str, Any] | str) -> tuple[np.ndarray, list[dict
     (K, 2) array of (lon, lat) and, parallel to it, the properties of the Feature each came from."""
     pts: list[np.ndarray] = []
     props: list[dict[str, Any]] = []
+    count = 0
     for path, geometry, properties in _geometries(_load(geojson), ""):
         where = f"{path}.coordinates" if path else "coordinates"
         if geometry["type"] == "Point":
             pts.append(np.array([_position(geometry["coordinates"], where)]))
         elif geometry["type"] == "MultiPoint":
-            pts.append(_positions(geometry["coordinates"], where, 1, "a MultiPoint"))
+            pts.append(_positions(geometry["coordinates"], where, 1, "a MultiPoint", MAX_POSITIONS))
         else:
             raise MissionValidationError(f"{path or 'GeoJSON'}: expected Point or MultiPoint sites, "
                                          f"got a {geometry['type']}")
         props.extend(dict(properties) for _ in range(len(pts[-1])))
+        count += len(pts[-1])
+        if count > MAX_POSITIONS:
+            raise MissionValidationError(f"{path or 'GeoJSON'}: more than {MAX_POSITIONS} sites in all")
     if not pts:
         raise MissionValidationError("GeoJSON: no sites (Point or MultiPoint) given")
     return np.vstack(pts), props
@@ -263,12 +284,35 @@ def _as_geometry(geometry_ne: shapely.Geometry | np.ndarray) -> shapely.Geometry
 
 
 def diameter_m(geometry_ne: shapely.Geometry | np.ndarray) -> float:
-    """The greatest distance between two points of the geometry, metres."""
-    hull = np.asarray(shapely.get_coordinates(_as_geometry(geometry_ne).convex_hull))
-    if len(hull) < 2:
+    """The greatest distance between two points of the geometry, metres: the widest antipodal pair of
+    its convex hull (rotating calipers), O(h) in the hull's h vertices instead of an h x h matrix."""
+    hull = _as_geometry(geometry_ne).convex_hull
+    pts = np.asarray(shapely.get_coordinates(hull), dtype=float)
+    if isinstance(hull, Polygon):
+        pts = pts[:-1]  # the ring's closing vertex repeats the first
+    if len(pts) < 2:
         return 0.0
-    diff = hull[:, None, :] - hull[None, :, :]
-    return float(np.sqrt((diff**2).sum(axis=-1)).max())
+    if len(pts) <= 3:  # a segment or a triangle: every pair is antipodal
+        return float(max(math.dist(a, b) for a in pts for b in pts))
+    return _calipers_diameter(pts)
+
+
+def _calipers_diameter(hull: np.ndarray) -> float:
+    """hull: the vertices of a convex polygon in order (either orientation), no repeats."""
+    n = len(hull)
+
+    def twice_area(a: int, b: int, c: int) -> float:  # of triangle (a, b, c), unsigned
+        (ax, ay), (bx, by), (cx, cy) = hull[a], hull[b], hull[c]
+        return abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+
+    best, j = 0.0, 1
+    for i in range(n):
+        k = (i + 1) % n
+        # advance j to the vertex farthest from edge (i, k): the area grows until it passes it
+        while twice_area(i, k, (j + 1) % n) > twice_area(i, k, j):
+            j = (j + 1) % n
+        best = max(best, math.dist(hull[i], hull[j]), math.dist(hull[k], hull[j]))
+    return best
 
 
 def check_area(polygon_ne: Polygon, max_area_m2: float, max_extent_m: float) -> None:

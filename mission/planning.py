@@ -22,6 +22,7 @@ import shapely.prepared
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import shortest_path
 from shapely.geometry import LineString, Polygon, box
+from shapely.geometry.polygon import orient
 
 from .errors import MissionValidationError
 
@@ -42,6 +43,11 @@ def _dedupe(path: np.ndarray, tol: float = 1e-9) -> np.ndarray:
 
 
 # -- coverage ------------------------------------------------------------------------------------
+
+# Planning cost grows faster than linearly with the segments (balancing bisects over strip paths):
+# 300 segments plan in about 8 s on a loaded 2-core machine; a 1 km^2 square at 5 m spacing needs 200.
+MAX_SWEEP_SEGMENTS = 300
+
 
 @dataclass(frozen=True)
 class _Segment:
@@ -82,12 +88,20 @@ class _Sweep:
         self.convex = area.area >= area.convex_hull.area * (1.0 - 1e-9)
         self.area = area
         self._inside = shapely.prepared.prep(area.buffer(1e-6))
+        self._inside_geometry = area.buffer(1e-6)
+        shapely.prepare(self._inside_geometry)  # for the vectorised covers() of _visible_from
         self._corners: np.ndarray | None = None  # visibility graph over the area's vertices, built on demand
+        self._transits: dict[tuple[bytes, bytes], list[np.ndarray]] = {}
         self.segments: list[_Segment] = []
         for k in range(n_lines):
             v0 = vmin + k * self.spacing
             band = uv_area.intersection(box(umin - 1.0, v0, umax + 1.0, v0 + self.spacing))
             parts = [g for g in getattr(band, "geoms", [band]) if g.geom_type == "Polygon" and g.area > 1e-9]
+            if len(self.segments) + len(parts) > MAX_SWEEP_SEGMENTS:
+                raise MissionValidationError(
+                    f"the area needs more than {MAX_SWEEP_SEGMENTS} survey-line segments at {spacing_m:g} m spacing "
+                    "(a very intricate outline or a very fine spacing): widen the spacing, simplify the outline "
+                    "or split the area")
             for part in sorted(parts, key=lambda g: g.bounds[0]):
                 pu0, _, pu1, _ = part.bounds
                 self.segments.append(_Segment(k, v0 + 0.5 * self.spacing, pu0, pu1))
@@ -152,38 +166,51 @@ class _Sweep:
         return pts
 
     def _visible(self, a: np.ndarray, b: np.ndarray) -> bool:
-        return bool(np.allclose(a, b) or self._inside.covers(LineString([a, b])))
+        return bool(np.abs(a - b).max() < 1e-9 or self._inside.covers(LineString([a, b])))
+
+    def _visible_from(self, p: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Which targets the straight leg from p reaches inside the area: one vectorised predicate
+        (GEOS on a prepared polygon) instead of a Python call per leg."""
+        lines = shapely.linestrings(np.stack([np.broadcast_to(p, targets.shape), targets], axis=1))
+        same = np.abs(targets - p).max(axis=1) < 1e-9
+        return same | shapely.covers(self._inside_geometry, lines)
+
+    def _corner_visibility(self) -> None:
+        """Shortest inside paths between every two reflex vertices of the area (visibility graph, then
+        all-pairs Dijkstra once), so each transit is one vectorised minimum over corner pairs. A
+        shortest path inside a polygon bends only at reflex vertices, so the others can be left out."""
+        self._corners = corners = _reflex_vertices(self.area)
+        m = len(corners)
+        graph = np.zeros((m, m))  # csgraph: 0 = no edge
+        for i in range(m - 1):
+            others = corners[i + 1:]
+            row = np.where(self._visible_from(corners[i], others), np.hypot(*(others - corners[i]).T), 0.0)
+            graph[i, i + 1:] = row
+            graph[i + 1:, i] = row
+        self._corner_dist, self._corner_pred = shortest_path(graph, directed=False, return_predecessors=True)
 
     def transit(self, a_ne: np.ndarray, b_ne: np.ndarray) -> list[np.ndarray]:
         """Intermediate waypoints of the shortest leg from a to b inside the area (visibility graph)."""
         if self.convex or self._visible(a_ne, b_ne):
             return []
+        key = (a_ne.tobytes(), b_ne.tobytes())
+        if key in self._transits:  # the balancing bisection asks for the same legs many times
+            return [p.copy() for p in self._transits[key]]
         if self._corners is None:
-            rings = [self.area.exterior, *self.area.interiors]
-            self._corners = np.vstack([np.asarray(r.coords)[:-1] for r in rings])
-            m = len(self._corners)
-            self._corner_graph = np.full((m, m), np.inf)
-            for i in range(m):
-                for j in range(i + 1, m):
-                    if self._visible(self._corners[i], self._corners[j]):
-                        d = float(np.hypot(*(self._corners[i] - self._corners[j])))
-                        self._corner_graph[i, j] = self._corner_graph[j, i] = d
-        m = len(self._corners)
-        graph = np.full((m + 2, m + 2), np.inf)
-        graph[:m, :m] = self._corner_graph
-        for k, p in ((m, a_ne), (m + 1, b_ne)):
-            for i in range(m):
-                if self._visible(p, self._corners[i]):
-                    graph[k, i] = graph[i, k] = float(np.hypot(*(p - self._corners[i])))
-        graph[~np.isfinite(graph)] = 0.0  # csgraph: 0 = no edge
-        _, pred = shortest_path(graph, directed=False, indices=m, return_predecessors=True)
-        if pred[m + 1] < 0:
+            self._corner_visibility()
+        corners = self._corners
+        to_a = np.where(self._visible_from(a_ne, corners), np.hypot(*(corners - a_ne).T), np.inf)
+        to_b = np.where(self._visible_from(b_ne, corners), np.hypot(*(corners - b_ne).T), np.inf)
+        total = to_a[:, None] + self._corner_dist + to_b[None, :]
+        first, last = np.unravel_index(int(np.argmin(total)), total.shape)
+        if not np.isfinite(total[first, last]):
             return []  # not connected inside (should not happen for a valid polygon): fly straight
-        chain, k = [], pred[m + 1]
-        while k != m:
-            chain.append(self._corners[k].copy())
-            k = pred[k]
-        return chain[::-1]
+        chain, k = [last], last
+        while k != first:
+            k = int(self._corner_pred[first, k])
+            chain.append(k)
+        self._transits[key] = [corners[k].copy() for k in chain[::-1]]
+        return [p.copy() for p in self._transits[key]]
 
     def strip_path(self, c0: float, c1: float, start_ne: np.ndarray | None, route_transits: bool = False) -> np.ndarray:
         cells = self.strip_cells(c0, c1)
@@ -213,6 +240,21 @@ class _Sweep:
             pos = np.array(pts[-1])
             remaining.remove(ci)
         return _dedupe(self.to_ne(np.array(pts)))
+
+
+def _reflex_vertices(area: Polygon) -> np.ndarray:
+    """(K, 2) vertices where the free space turns: reflex corners of the outer ring, convex corners of
+    the holes. With the outer ring counter-clockwise and the holes clockwise, the area is always on
+    the left of travel, so both are the vertices where the boundary turns right."""
+    oriented = orient(area, 1.0)
+    out = []
+    for ring in (oriented.exterior, *oriented.interiors):
+        pts = np.asarray(ring.coords)[:-1]
+        before, after = pts - np.roll(pts, 1, axis=0), np.roll(pts, -1, axis=0) - pts
+        turn = before[:, 0] * after[:, 1] - before[:, 1] * after[:, 0]
+        out.append(pts[turn < 0])
+    corners = np.vstack(out)
+    return corners if len(corners) else np.zeros((0, 2))
 
 
 def coverage_paths(area_ne: Polygon, n_uavs: int, spacing_m: float,
