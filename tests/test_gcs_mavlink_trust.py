@@ -330,6 +330,7 @@ async def _emulator_session(sim):
         before = {s: (gcs.vehicle(s).home_lat_deg, gcs.vehicle(s).home_lon_deg, gcs.vehicle(s).home_alt_m,
                       gcs.vehicle(s).mode) for s in (1, 2)}
         peers = dict(link.peers)
+        real_traffic_dropped = gcs.trust.dropped_by_reason()  # before the forger: only pre-heartbeat frames
         forger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         forger.bind(("127.0.0.1", 0))
         forger_addr = forger.getsockname()
@@ -365,7 +366,8 @@ async def _emulator_session(sim):
         metrics.track_mavlink(gcs)
         facts = dict(ids=[v.sysid for v in gcs.vehicles()], before=before, after=after, peers_before=peers,
                      peers_after=dict(link.peers), dropped=gcs.trust.dropped_by_reason(), bad=link.bad_frames,
-                     alerts={a[1] for a in alerts}, metrics=metrics.render().decode(), claims=claims)
+                     alerts={a[1] for a in alerts}, metrics=metrics.render().decode(), claims=claims,
+                     real_traffic_dropped=real_traffic_dropped)
         # The real vehicles still fly: vehicle 1 takes off, and both land.
         await gcs.arm_and_takeoff(1, 5.0)
         deadline = loop.time() + 60
@@ -378,6 +380,10 @@ async def _emulator_session(sim):
             assert loop.time() < deadline, "vehicle 1 did not land and disarm"
             await asyncio.sleep(0.1)
         facts["flew"] = True
+        # Forged frames never reach the value checks (they fail at the sender), so any value drop
+        # would be the real vehicles' own telemetry during the flight, the home reset at arming included.
+        facts["value_drops"] = {k: n for k, n in gcs.trust.dropped_by_reason().items()
+                                if k in ("non_finite", "out_of_range", "home_jump")}
         return facts
     finally:
         await gcs.close()
@@ -386,7 +392,8 @@ async def _emulator_session(sim):
 def test_forged_and_corrupt_datagrams_leave_a_flying_fleet_unchanged(tmp_path):
     with run_sim(tmp_path, vehicles=2, speedup=4.0) as sim:
         r = asyncio.run(_emulator_session(sim))
-    assert r["ids"] == [1, 2]  # no phantom among ~1,500 forged new-id frames
+    assert set(r["real_traffic_dropped"]) <= {"unbound"}, r["real_traffic_dropped"]  # the emulator's values pass
+    assert r["ids"] == [1, 2]  # no phantom among ~1,000 forged new-id frames
     for s in (1, 2):
         lat, lon, alt, mode = r["after"][s]
         lat0, lon0, alt0, mode0 = r["before"][s]
@@ -400,6 +407,7 @@ def test_forged_and_corrupt_datagrams_leave_a_flying_fleet_unchanged(tmp_path):
     assert {"mavlink_foreign_sender", "mavlink_not_allowed"} <= r["alerts"]
     assert 'uavc_mavlink_dropped_total{message="HOME_POSITION",reason="foreign_sender"}' in r["metrics"]
     assert r["flew"]
+    assert r["value_drops"] == {}, r["value_drops"]
 
 
 def test_serve_and_up_admit_a_configured_fleet_only(capsys):
