@@ -114,6 +114,7 @@ class Service:
         self.alerts: deque[dict] = deque(maxlen=1000)  # watchdog alarms, newest last; `seq` orders them
         self._alert_seq = 0
         self._restores: dict[int, asyncio.Task] = {}  # sysid -> putting its fence and parameters back
+        self._restoring: dict[int, MissionExecutor] = {}  # sysid -> the mission whose restore that is
 
     # -- lifecycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -268,10 +269,16 @@ class Service:
 
     def _launch(self, mission_id: int, plan: MissionPlan, spec, resume_from: dict | None,
                 submitted_at: float) -> None:
+        owner_fences = {}
         for sysid in plan.sysids:  # a vehicle taken by this mission: its last mission's restore stops here
             pending = self._restores.pop(sysid, None)
+            last = self._restoring.pop(sysid, None)
             if pending is not None:
                 pending.cancel()
+                # The vehicle may still carry the last mission's fence: its owner's fence is the one
+                # the last mission kept, to be put back when this mission is over.
+                if last is not None and sysid in last.setup.owner_fences:
+                    owner_fences[sysid] = last.setup.owner_fences[sysid]
         recorder = DbRecorder(mission_id)
         loop = asyncio.get_running_loop()
 
@@ -290,6 +297,7 @@ class Service:
                                    on_alert=lambda alarm: self.alert(mission_id, alarm.sysid, alarm.kind,
                                                                      alarm.message),
                                    sampled_sites=[(int(v), int(site)) for v, site in sampled])
+        executor.setup.owner_fences.update(owner_fences)
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
         run.task = asyncio.create_task(self._run(run, plan))
@@ -327,8 +335,14 @@ class Service:
             for sysid in run.sysids:
                 task = asyncio.create_task(self._restore_vehicle(mid, sysid, run.executor))
                 self._restores[sysid] = task
-                task.add_done_callback(lambda t, s=sysid: self._restores.pop(s, None)
-                                       if self._restores.get(s) is t else None)
+                self._restoring[sysid] = run.executor
+                task.add_done_callback(self._restore_done)
+
+    def _restore_done(self, task: asyncio.Task) -> None:
+        for sysid, t in list(self._restores.items()):
+            if t is task:
+                del self._restores[sysid]
+                self._restoring.pop(sysid, None)
 
     async def _restore_vehicle(self, mission_id: int | None, sysid: int, executor: MissionExecutor | None) -> None:
         """Once the vehicle is down: its fence and parameters as they were before the mission
