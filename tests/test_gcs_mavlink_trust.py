@@ -429,3 +429,39 @@ def test_serve_and_up_admit_a_configured_fleet_only(capsys):
     with pytest.raises(SystemExit):
         settings(add_serve_arguments, ["--allow-vehicles", "0-3"])
     assert "outside 1-254" in capsys.readouterr().err
+
+
+async def _service_session(tmp_path):
+    import httpx
+
+    from api.app import create_app
+    from api.auth import add_officer
+    from api.service import Service, ServiceSettings
+
+    settings = ServiceSettings(db_url=f"sqlite:///{tmp_path / 'service.db'}", allowed_vehicles=frozenset({1}))
+    svc = Service(settings)
+    with svc.sessions() as s:
+        token = add_officer(s, "watcher", "observer")
+    link = await svc.gcs.connect("udpin://127.0.0.1:0", name="link0")
+    try:
+        feed = Feed(svc.gcs, link)
+        feed(REAL, 1, heartbeat())
+        feed(FORGER, 1, home(121.45, -192.16, 1.69e6))
+        feed(FORGER, 9, heartbeat())
+        link.datagram(b"\xfd\x09garbage", REAL)
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=create_app(settings, svc)),
+                                     base_url="http://service") as client:
+            metrics = (await client.get("/metrics", headers={"Authorization": f"Bearer {token}"})).text
+        return metrics, [(a["vehicle"], a["kind"]) for a in svc.alerts], [v.sysid for v in svc.gcs.vehicles()]
+    finally:
+        await svc.gcs.close()
+        svc.engine.dispose()
+
+
+def test_the_service_shows_drops_in_metrics_and_raises_alerts(tmp_path):
+    metrics, alerts, ids = asyncio.run(_service_session(tmp_path))
+    assert ids == [1]
+    assert 'uavc_mavlink_dropped_total{message="HOME_POSITION",reason="foreign_sender"} 1.0' in metrics
+    assert 'uavc_mavlink_dropped_total{message="HEARTBEAT",reason="not_allowed"} 1.0' in metrics
+    assert 'uavc_mavlink_dropped_total{message="",reason="bad_frame"} 1.0' in metrics
+    assert alerts == [(1, "mavlink_foreign_sender"), (9, "mavlink_not_allowed")]
