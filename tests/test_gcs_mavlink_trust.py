@@ -125,7 +125,9 @@ async def _forgery_session():
         for sysid in (3, 42, 250):
             feed(FORGER, sysid, heartbeat())
         feed(FORGER, 2, m.MAVLink_attitude_message(0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0))  # 2 has no heartbeat yet
-        feed(FORGER, 255, m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
+        gcs_heartbeat = m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+        feed(FORGER, 255, gcs_heartbeat)
+        feed(FORGER, 2, gcs_heartbeat)  # a ground station on an allowed id is no vehicle either
         after = (v.home_lat_deg, v.home_lon_deg, v.home_alt_m, v.mode, v.lat_deg)
         feed(REAL, 1, m.MAVLink_command_ack_message(m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_RESULT_ACCEPTED))
         metrics = Metrics()
@@ -146,7 +148,7 @@ def test_frames_from_another_sender_change_nothing():
     assert r["peers"] == {1: REAL}  # commands for vehicle 1 still go to vehicle 1
     assert r["stats"] == {(1, 1)}
     assert not r["forged_ack_resolved"] and r["real_ack_resolved"]
-    assert r["dropped"] == {"foreign_sender": 5, "not_allowed": 3, "unbound": 1, "ground_station": 1}
+    assert r["dropped"] == {"foreign_sender": 5, "not_allowed": 3, "unbound": 1, "ground_station": 2}
     kinds = {(sysid, kind) for sysid, kind, _ in r["alerts"]}
     assert {(1, "mavlink_foreign_sender"), (42, "mavlink_not_allowed"), (250, "mavlink_not_allowed")} <= kinds
     assert len([a for a in r["alerts"] if a[1] == "mavlink_foreign_sender"]) == 1  # one per vehicle and minute
