@@ -205,8 +205,8 @@ class FleetState:
         v = self.vehicles.get(sysid)
         if v is None:
             if kind != "HEARTBEAT":
-                return None  # a vehicle exists once it has sent a heartbeat
-            v = self.vehicles[sysid] = VehicleState(sysid, link=link_name)
+                return None  # a vehicle exists once it has sent a heartbeat (a plausible one)
+            v = VehicleState(sysid, link=link_name)
         now = self.clock()
         if kind == "HEARTBEAT" and self.adsb:
             self.expire_adsb(now)
@@ -215,6 +215,7 @@ class FleetState:
             problem = handler(v, msg, now)
             if problem is not None:
                 return problem
+        self.vehicles.setdefault(sysid, v)
         v.last_heard_s = now
         v.link = link_name
         for listener in list(self.listeners):

@@ -192,16 +192,19 @@ async def _implausible_session():
         feed(REAL, 1, global_pos(30.2841, 120.1551, 11.0))
         feed(REAL, 1, home(30.2841, 120.1551, 11.0))
         rehomed = v.home_lat_deg
+        # An implausible first heartbeat makes no vehicle.
+        feed(REAL, 2, m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 1, 0, 200, 3))
+        no_vehicle = gcs.state.vehicle(2) is None
         # Another autopilot's custom_mode means nothing to us: its base mode is shown.
         feed(REAL, 2, heartbeat(autopilot=m.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=89 << 16))
-        return unchanged, dropped, rehomed, gcs.vehicle(2).mode
+        return unchanged, dropped, rehomed, no_vehicle, gcs.vehicle(2).mode
     finally:
         await gcs.close()
 
 
 def test_implausible_values_are_dropped_and_counted():
-    unchanged, dropped, rehomed, generic_mode = asyncio.run(_implausible_session())
-    assert unchanged
+    unchanged, dropped, rehomed, no_vehicle, generic_mode = asyncio.run(_implausible_session())
+    assert unchanged and no_vehicle
     assert dropped == {"non_finite": 5, "out_of_range": 7, "home_jump": 1}
     assert rehomed == pytest.approx(30.2841)
     assert generic_mode == "GENERIC"  # base_mode has only the custom-mode flag
