@@ -9,7 +9,7 @@ SPEEDUP ?= 1
 # `make run SIGNING_KEY=~/.uavcluster/signing.key`: emulator and service share one MAVLink 2 key.
 SIGNING_KEY ?=
 
-.PHONY: run test test-px4 lint bench-sim clean
+.PHONY: run test test-px4 lint bench-sim clean postgresql-server
 
 # The venv is rebuilt only when pyproject.toml changes, so a second run installs nothing.
 $(STAMP): pyproject.toml
@@ -32,13 +32,23 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
-test: $(KERNEL_STAMP) lint
+test: $(KERNEL_STAMP) lint postgresql-server
 	env -u PX4_SITL_BIN $(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
 test-px4: $(KERNEL_STAMP)
 	@test -n "$(PX4_SITL_BIN)" || { echo "make test-px4: set PX4_SITL_BIN=/path/to/PX4-Autopilot/build/px4_sitl_default/bin/px4"; exit 2; }
 	$(PY) -m pytest -q tests/px4 -rs; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+
+# The PostgreSQL tests start their own server from Debian's server binaries (tests/postgres.py). As
+# root (CI), a missing server is installed here; otherwise, or if that fails, those tests skip and say why.
+postgresql-server:
+	@if [ "$$(id -u)" = 0 ] && ! command -v initdb >/dev/null && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+	  echo "installing Debian's postgresql for the PostgreSQL tests"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  { apt-get install -y -q postgresql >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q postgresql >/dev/null; }; } \
+	    || echo "could not install postgresql: the PostgreSQL tests will skip"; \
+	fi
 
 bench-sim: $(KERNEL_STAMP)
 	$(VENV)/bin/uavcluster bench sim --vehicles 200 --seconds 10 --json

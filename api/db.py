@@ -7,9 +7,18 @@ their artefacts (PNG, GeoJSON), and an audit entry for every command an officer 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from alembic.util import CommandError
 from sqlalchemy import (
     JSON,
     Boolean,
@@ -25,7 +34,7 @@ from sqlalchemy import (
     inspect,
     text,
 )
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
 
 DEFAULT_DB_URL = "sqlite:///uavcluster.db"
@@ -139,7 +148,8 @@ class ParamOriginal(Base):
 
 
 def make_engine(url: str = DEFAULT_DB_URL) -> Engine:
-    """Engine with the schema created; SQLite gets WAL (readers never block the mission writer)."""
+    """Engine with the schema brought to this version's (migrate()); SQLite gets WAL (readers never
+    block the mission writer)."""
     sqlite = url.startswith("sqlite")
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 15} if sqlite else {},
                            pool_pre_ping=not sqlite)
@@ -151,39 +161,89 @@ def make_engine(url: str = DEFAULT_DB_URL) -> Engine:
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
-    Base.metadata.create_all(engine)
-    add_missing_columns(engine)
+    migrate(engine)
     return engine
 
 
 class SchemaError(RuntimeError):
-    """The database has a table this version cannot use as it is."""
+    """The database has a schema this version cannot use as it is."""
 
 
-def add_missing_columns(engine: Engine) -> list[str]:
-    """Bring tables made by an older version up to the models by adding the columns they lack
-    (create_all only creates missing tables). Only additive, data-keeping changes: a new column
-    must be nullable or have a scalar default, which existing rows then get. Returns the
-    "table.column" names added."""
-    insp = inspect(engine)
-    added = []
-    for table in Base.metadata.sorted_tables:
-        have = {c["name"] for c in insp.get_columns(table.name)}
-        for col in table.columns:
-            if col.name in have:
-                continue
-            default = col.default.arg if col.default is not None and col.default.is_scalar else None
-            if default is None and not col.nullable:
-                raise SchemaError(f"table {table.name} lacks column {col.name}, which has no default to give "
-                                  "existing rows; this database was made by an incompatible version")
-            ddl = f"ALTER TABLE {table.name} ADD COLUMN {col.name} {col.type.compile(dialect=engine.dialect)}"
-            if default is not None:
-                quoted = "'" + default.replace("'", "''") + "'" if isinstance(default, str) else str(default)
-                ddl += f" DEFAULT {quoted}"
-            with engine.begin() as conn:
-                conn.execute(text(ddl))
-            added.append(f"{table.name}.{col.name}")
-    return added
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+
+
+def _alembic_config(connection: Connection) -> Config:
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.attributes["connection"] = connection
+    return cfg
+
+
+def legacy_revision(connection: Connection) -> str | None:
+    """The migration a database made before Alembic (no alembic_version table) stands at, from the tables
+    and columns it has; None for an empty database. Releases before Alembic created the tables of their
+    models and added missing columns by hand, in the order of the revisions 0001-0004."""
+    insp = inspect(connection)
+    tables = set(insp.get_table_names())
+    if "missions" not in tables:
+        return None
+    columns = {c["name"] for c in insp.get_columns("missions")}
+    if "first_setpoint_ms" not in columns:
+        return "0001"
+    if "sample_count" not in columns:
+        return "0002"
+    if "param_originals" not in tables:
+        return "0003"
+    return "0004"
+
+
+@contextlib.contextmanager
+def _migration_lock(connection: Connection) -> Iterator[None]:
+    """One migrating process at a time (a service and an `officer add` may start together): an advisory
+    lock on PostgreSQL, a file lock beside a SQLite file."""
+    url = connection.engine.url
+    if connection.dialect.name == "postgresql":
+        connection.execute(text("SELECT pg_advisory_xact_lock(727172)"))  # held until the transaction ends
+        yield
+    elif connection.dialect.name == "sqlite" and url.database not in (None, "", ":memory:"):
+        with open(f"{url.database}.migrate-lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+    else:
+        yield
+
+
+def _known(script: ScriptDirectory, revision: str) -> bool:
+    try:
+        return script.get_revision(revision) is not None
+    except CommandError:
+        return False
+
+
+def migrate(engine: Engine) -> list[str]:
+    """Upgrade the database to the newest migration (api/migrations): an empty one is created, one made
+    before Alembic is first stamped with the revision its tables show (legacy_revision), one made by a
+    newer version is refused. Returns the revisions applied."""
+    script = ScriptDirectory.from_config(_alembic_config(None))  # type: ignore[arg-type]
+    head = script.get_current_head()
+    with engine.begin() as conn, _migration_lock(conn):
+        cfg = _alembic_config(conn)
+        current = MigrationContext.configure(conn).get_current_revision()
+        if current is None:
+            current = legacy_revision(conn)
+            if current is not None:
+                command.stamp(cfg, current)
+        elif not _known(script, current):
+            raise SchemaError(f"the database is at schema revision {current}, which this version does not know "
+                              f"(its newest is {head}): it was made by a newer version")
+        if current == head:
+            return []
+        applied = [r.revision for r in script.iterate_revisions(head, current)][::-1]
+        command.upgrade(cfg, "head")
+    return applied
 
 
 def session_factory(engine: Engine) -> sessionmaker:
