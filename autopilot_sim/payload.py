@@ -12,7 +12,9 @@ it is in the air, and the autopilot's MISSION_ITEM_REACHED.
     than PLD_REACH_M above it (the hose's reach): "SITE",
     then "pH", "COD", "TP", "NH3N", "DO" for PLD_WATER_PERIOD, and a STATUSTEXT;
   - the parameter protocol for its own component id only (target_component 191), with PX4's
-    bytewise INT32 encoding.
+    bytewise INT32 encoding;
+  - every PM2.5 reading also in an onboard log per flight, fetched with MAVLink's log protocol
+    (payload_log), so readings lost on the link are not lost.
 
 `PayloadComponent` is pure: callers feed it time, state and decoded messages and send what it
 returns, so the emulator and the standalone process share every decision.
@@ -26,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from .payload_log import ReadingLog
 from .protocols import decode_param_value, encode_param_value
 from .world import PM25_PHASES, WATER_PERIODS, World
 
@@ -109,6 +112,8 @@ class PayloadComponent:
         self._next_pm25_s = 0.0
         self._pending: list[tuple[object, str]] = []
         self.samples_taken = 0
+        self.log = ReadingLog()  # every PM2.5 reading, one log per flight (payload_log)
+        self._was_in_air = False
 
     # -- periodic ----------------------------------------------------------------------------
     def poll(self, now_s: float, boot_ms: int, in_air: bool, pos_ned: np.ndarray | None,
@@ -121,6 +126,9 @@ class PayloadComponent:
             self._next_heartbeat_s = hb_s + 1.0
             out.append(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
                                                    M.MAV_STATE_ACTIVE, 3))
+        if in_air and not self._was_in_air:
+            self.log.start_flight()
+        self._was_in_air = in_air
         rate = self.params["PLD_PM25_RATE"]
         if now_s < self._next_pm25_s - 1.0 / max(rate, 1e-3) - 1.0:
             self._next_pm25_s = now_s  # the vehicle's clock went back (a reboot): start again
@@ -129,13 +137,15 @@ class PayloadComponent:
             phase = PM25_PHASES[int(self.params["PLD_PM25_PHASE"])]
             value = float(self.world.pm25_at(np.asarray(pos_ned, dtype=float).reshape(1, 3), phase)[0])
             if math.isfinite(value):
-                value += self.world.pm25_noise_ugm3 * self.rng.standard_normal()
-                out.append(_named(boot_ms, "PM25", max(value, 0.0)))
+                value = max(value + self.world.pm25_noise_ugm3 * self.rng.standard_normal(), 0.0)
+                self.log.record(boot_ms, value, pos_ned)
+                out.append(_named(boot_ms, "PM25", value))
         return out
 
     def poll_params(self) -> list[tuple[object, M.MAVLink_message]]:
+        """Queued replies due now: parameter list entries, then log data being downloaded."""
         due, self._pending = self._pending[: self.PER_POLL], self._pending[self.PER_POLL:]
-        return [(peer, self.params.value_message(name)) for peer, name in due]
+        return [(peer, self.params.value_message(name)) for peer, name in due] + self.log.poll()
 
     # -- the water sampler -------------------------------------------------------------------
     def on_item_reached(self, seq: int, boot_ms: int, in_air: bool, pos_ned: np.ndarray | None) -> list:
@@ -170,6 +180,8 @@ class PayloadComponent:
     def handle(self, msg, peer: object) -> list[tuple[object, M.MAVLink_message]]:
         """(peer or None for every link, reply) for a decoded message addressed to us."""
         kind = msg.get_type()
+        if kind.startswith("LOG_"):
+            return self.log.handle(msg, peer)
         if kind == "PARAM_REQUEST_LIST":
             self._pending = [(p, n) for p, n in self._pending if p is not peer]
             self._pending.extend((peer, name) for name in self.params.names())
