@@ -24,15 +24,24 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .controller import ATTITUDE_LAG_S, IDLE_THRUST_FRACTION, MIXER_TOL_N, MOTORS_FLYING, MOTORS_OFF, SETTLE_TIME_S
+from .controller import (
+    ACC_FF_EASE_S,
+    ACC_FF_MAX_MPS2,
+    ATTITUDE_LAG_S,
+    IDLE_THRUST_FRACTION,
+    MIXER_TOL_N,
+    MOTORS_FLYING,
+    MOTORS_OFF,
+    SETTLE_TIME_S,
+)
 from .physics import GRAVITY_MPS2, LIFTOFF_TOL_MPS, Airframe
 
 # Slots of the constants vector (one small array instead of a dozen scalar arguments).
 C_MASS, C_ROTOR_MAX, C_MOTOR_TAU, C_DRAG_LIN, C_DRAG_QUAD, C_GRAVITY = 0, 1, 2, 3, 4, 5
 C_SETTLE, C_LAG, C_IDLE, C_MOTORS_FLYING, C_MOTORS_OFF = 6, 7, 8, 9, 10
 C_IX, C_IY, C_IZ = 11, 12, 13
-C_MIXER_TOL, C_LIFTOFF_TOL = 14, 15
-N_CONSTANTS = 16
+C_MIXER_TOL, C_LIFTOFF_TOL, C_ACC_FF_MAX, C_ACC_FF_EASE = 14, 15, 16, 17
+N_CONSTANTS = 18
 _FLOAT_MAX = np.finfo(np.float64).max  # what np.nan_to_num makes of +inf
 
 # Argument groups in the kernel's order: CompiledPlant gathers them by these attribute names.
@@ -64,6 +73,8 @@ def kernel_constants(airframe: Airframe) -> np.ndarray:
     c[C_IX], c[C_IY], c[C_IZ] = airframe.inertia_kgm2
     c[C_MIXER_TOL] = MIXER_TOL_N
     c[C_LIFTOFF_TOL] = LIFTOFF_TOL_MPS
+    c[C_ACC_FF_MAX] = ACC_FF_MAX_MPS2
+    c[C_ACC_FF_EASE] = ACC_FF_EASE_S
     return c
 
 
@@ -125,6 +136,8 @@ def advance_plant(outer_at, dt_s,
     rotor_max = c[C_ROTOR_MAX]
     mixer_tol = c[C_MIXER_TOL]
     liftoff_tol = c[C_LIFTOFF_TOL]
+    acc_ff_max = c[C_ACC_FF_MAX]
+    acc_ff_ease = c[C_ACC_FF_EASE]
     thrust_max = 4.0 * rotor_max
     gravity = c[C_GRAVITY]
     settle = c[C_SETTLE]
@@ -200,9 +213,21 @@ def advance_plant(outer_at, dt_s,
                 vz = ff2 if np.isnan(ez_raw) else ff2 + cmd_z
                 vel_des[i, 0], vel_des[i, 1] = vx, vy
                 vel_des[i, 2] = max(min(vz, speed_dn), -speed_up)
-                for j in range(3):
-                    a = sp_acc[i, j]
-                    acc_sp[i, j] = 0.0 if np.isnan(a) else a
+                # CascadedController._limit_acc_feedforward: not past the velocity limits
+                a0, a1, a2 = _nan_to_zero(sp_acc[i, 0]), _nan_to_zero(sp_acc[i, 1]), _nan_to_zero(sp_acc[i, 2])
+                peak = max(max(abs(a0), abs(a1)), abs(a2))
+                if peak > acc_ff_max:
+                    scale = acc_ff_max / max(peak, 1e-12)
+                    a0, a1, a2 = a0 * scale, a1 * scale, a2 * scale
+                v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
+                room = max(speed_xy - np.sqrt(v0 * v0 + v1 * v1), 0.0) / acc_ff_ease
+                norm = np.sqrt(a0 * a0 + a1 * a1)
+                if a0 * v0 + a1 * v1 > 0.0 and norm > room:
+                    scale = room / max(norm, 1e-12)
+                    a0, a1 = a0 * scale, a1 * scale
+                acc_sp[i, 0], acc_sp[i, 1] = a0, a1
+                up_room = max(speed_up + v2, 0.0) / acc_ff_ease
+                acc_sp[i, 2] = min(max(a2, -up_room), max(speed_dn - v2, 0.0) / acc_ff_ease)
                 yawrate_sp[i] = 0.0 if np.isnan(sp_yawrate[i]) else sp_yawrate[i]
                 kp[i, 0], kp[i, 1], kp[i, 2] = g_xy_vel_p[i], g_xy_vel_p[i], g_z_vel_p[i]
                 ki[i, 0], ki[i, 1], ki[i, 2] = g_xy_vel_i[i], g_xy_vel_i[i], g_z_vel_i[i]
@@ -423,6 +448,11 @@ def _nan_to_num(v: float) -> float:
     if np.isinf(v):
         return _FLOAT_MAX if v > 0 else -_FLOAT_MAX
     return v
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _nan_to_zero(v: float) -> float:
+    return 0.0 if np.isnan(v) else v
 
 
 @numba.njit(cache=True, error_model="numpy")

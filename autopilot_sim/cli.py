@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ipaddress
 import json
 import logging
 import sys
@@ -65,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--home", type=_home, help="world origin LAT,LON,ALT (overrides the world file)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--gcs-host", default="127.0.0.1", help="where the GCS link sends (default 127.0.0.1)")
+    p.add_argument("--bind-host", default="127.0.0.1",
+                   help="address the vehicles' UDP sockets bind (default 127.0.0.1: this host only; 0.0.0.0 lets"
+                        " other hosts reach them, e.g. a GCS in another container)")
     p.add_argument("--gcs-port", type=int, default=GCS_PORT, help="GCS port (default 14550)")
     p.add_argument("--api-host", default="127.0.0.1", help="where the offboard/API links send")
     p.add_argument("--api-port-base", type=int, default=API_PORT_BASE,
@@ -93,6 +97,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def _check_reachable(bind_host: str, *remotes: str) -> None:
+    """A socket bound to loopback cannot send to another host: say so before a silent fleet."""
+    try:
+        if not ipaddress.ip_address(bind_host).is_loopback:
+            return
+    except ValueError:
+        return  # a host name: the bind itself says whether it works
+    for host in remotes:
+        try:
+            loopback = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = host == "localhost"
+        if not loopback:
+            raise SimError(f"--bind-host {bind_host} cannot reach {host}: bind --bind-host 0.0.0.0 (or an address"
+                           f" of this host on that network) to talk to other hosts")
+
+
 def build_server(args: argparse.Namespace) -> SimServer:
     world = World.from_file(args.world) if args.world else World()
     if args.home:
@@ -114,7 +135,8 @@ def build_server(args: argparse.Namespace) -> SimServer:
         # several emulators side by side) binds ephemeral ports so emulators never collide.
         px4_plan = args.api_port_base == API_PORT_BASE and args.gcs_port == GCS_PORT
         local = PX4_LOCAL_PORT_BASE if px4_plan else (0, 0)
-    return SimServer(Fleet(config, world), gcs_host=args.gcs_host, gcs_port=args.gcs_port,
+    _check_reachable(args.bind_host, args.gcs_host, args.api_host)
+    return SimServer(Fleet(config, world), gcs_host=args.gcs_host, gcs_port=args.gcs_port, bind_host=args.bind_host,
                      api_host=args.api_host, api_port_base=args.api_port_base, local_port_base=local,
                      payload=not args.no_payload, signing_key=getattr(args, "signing_key", None),
                      signing_dir=getattr(args, "signing_dir", None))

@@ -1,6 +1,7 @@
 """MAV_CMD handlers of the autopilot (component 1): each returns an Outcome; anything not
 listed is MAV_RESULT_UNSUPPORTED. Stream-interval commands act on the link they arrive on, as
-PX4's per-instance streams do."""
+PX4's per-instance streams do. Parameters that are not numbers, and positions that are not
+places, are refused before a handler runs (input_checks.py)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from . import input_checks as checks
 from . import streams
 from . import telemetry as tm
 from .modes import FlightMode, from_px4
-from .vehicle import ACCEPTED, Outcome, Vehicle
+from .vehicle import ACCEPTED, DENIED, Outcome, Vehicle
 
 if TYPE_CHECKING:
     from .mavlink_server import Endpoint, VehicleLink
@@ -29,7 +31,16 @@ class CommandTable:
         handler = getattr(self, f"cmd_{command}", None)
         if handler is None:
             return Outcome(M.MAV_RESULT_UNSUPPORTED)
+        problem = checks.command_problem(command, p)
+        if problem:
+            return self._refuse(link, command, problem)
         return handler(link, ep, p, frame)
+
+    @staticmethod
+    def _refuse(link: VehicleLink, command: int, text: str, result: int = DENIED) -> Outcome:
+        """Bad input: the answer, and a STATUSTEXT that a flood of such commands cannot multiply."""
+        link.vehicle.refusals(checks.command_name(command), text)
+        return Outcome(result, text)
 
     @staticmethod
     def _alt_amsl(v: Vehicle, alt: float, frame: int) -> float:
@@ -40,13 +51,20 @@ class CommandTable:
         return alt
 
     def cmd_400(self, link, ep, p, frame):  # COMPONENT_ARM_DISARM
+        action = math.floor(p[0] + 0.5)  # Commander.cpp: lroundf(param1) must be an arming action
+        if action not in (0, 1):
+            return self._refuse(link, 400, f"Unsupported ARM_DISARM param: {p[0]:.3f}")
         force = int(round(p[1])) == FORCE_ARM_MAGIC if not math.isnan(p[1]) else False
-        if p[0] == 1:
+        if action == 1:
             return link.vehicle.arm(force=force)
         return link.vehicle.disarm(force=force)
 
     def cmd_22(self, link, ep, p, frame):  # NAV_TAKEOFF
-        return link.vehicle.takeoff(self._alt_amsl(link.vehicle, p[6], frame))
+        alt = self._alt_amsl(link.vehicle, p[6], frame)
+        problem = checks.position_problem(math.nan, math.nan, alt)
+        if problem:
+            return self._refuse(link, 22, f"Takeoff denied: {problem}")
+        return link.vehicle.takeoff(alt)
 
     def cmd_21(self, link, ep, p, frame):  # NAV_LAND
         return link.vehicle.land()
@@ -67,14 +85,26 @@ class CommandTable:
 
     def cmd_192(self, link, ep, p, frame):  # DO_REPOSITION
         v = link.vehicle
-        return v.reposition(p[4], p[5], self._alt_amsl(v, p[6], frame), p[0] if not math.isnan(p[0]) else -1)
+        alt = self._alt_amsl(v, p[6], frame)
+        problem = checks.position_problem(p[4], p[5], alt)
+        if problem:
+            return self._refuse(link, 192, f"Reposition denied: {problem}")
+        return v.reposition(p[4], p[5], alt, p[0] if not math.isnan(p[0]) else -1)
 
     def cmd_178(self, link, ep, p, frame):  # DO_CHANGE_SPEED
         return link.vehicle.change_speed(p[1])
 
     def cmd_179(self, link, ep, p, frame):  # DO_SET_HOME
         v = link.vehicle
-        return v.set_home(p[0] == 1, p[4], p[5], self._alt_amsl(v, p[6], frame))
+        use_current = p[0] == 1
+        alt = self._alt_amsl(v, p[6], frame)
+        if not use_current:
+            # Commander.cpp: a non-finite position is DENIED (NaN: Vehicle.set_home). PX4 takes any
+            # finite one; a latitude past the pole or a home 1,000 km up is refused here too.
+            problem = checks.position_problem(p[4], p[5], alt)
+            if problem:
+                return self._refuse(link, 179, f"Set home denied: {problem}")
+        return v.set_home(use_current, p[4], p[5], alt)
 
     def cmd_185(self, link, ep, p, frame):  # DO_FLIGHTTERMINATION
         if p[0] > 0.5:
@@ -94,6 +124,9 @@ class CommandTable:
 
     def cmd_511(self, link, ep, p, frame):  # SET_MESSAGE_INTERVAL, on this link
         msgid, interval_us = int(p[0]), p[1]
+        if msgid == M.MAVLINK_MSG_ID_HEARTBEAT:
+            # mavlink_receiver.cpp set_message_interval: PX4 never lets a link change its heartbeat.
+            return Outcome(M.MAV_RESULT_FAILED, "the heartbeat rate is fixed")
         if msgid not in streams.ALL_STREAMED:
             return Outcome(M.MAV_RESULT_UNSUPPORTED, f"no stream for message {msgid}")
         if interval_us == 0:

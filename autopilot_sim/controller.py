@@ -102,6 +102,13 @@ IDLE_THRUST_FRACTION = 0.05
 SETTLE_TIME_S = 0.15  # time constant of the smoothed setpoint's final approach
 ATTITUDE_LAG_S = 0.12  # how long the tilt takes to follow a thrust-vector change
 MIXER_TOL_N = 1e-9  # see the mixer's yaw-room test
+# An acceleration setpoint is scaled down to this largest component (10 g, beyond any multicopter's
+# thrust and tilt, so what is flown saturates the same): the velocity-limit cut below then works on
+# numbers of the flight's size, not on 1e30s whose rounding would steer.
+ACC_FF_MAX_MPS2 = 100.0
+# Time the acceleration setpoint may take to close the gap to a velocity limit (see
+# _limit_acc_feedforward): a gain of 1/ACC_FF_EASE_S on the speed, near the velocity loop's own.
+ACC_FF_EASE_S = 0.5
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -120,6 +127,38 @@ def _braking_speed(dist: np.ndarray, acc: np.ndarray, jerk: np.ndarray) -> np.nd
     """
     lag = acc * acc / (2.0 * jerk)
     return -lag + np.sqrt(lag * lag + 2.0 * acc * dist)
+
+
+def _speed_limits(sp: Setpoints, g: Gains) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Horizontal, upward and downward speed limits: the mode's caps under the gains' limits."""
+    return (np.minimum(sp.speed_xy_mps, g.vel_xy_max_mps), np.minimum(sp.speed_up_mps, g.vel_up_max_mps),
+            np.minimum(sp.speed_down_mps, g.vel_down_max_mps))
+
+
+def _limit_acc_feedforward(acc: np.ndarray, vel: np.ndarray, speed_xy: np.ndarray, speed_up: np.ndarray,
+                           speed_dn: np.ndarray) -> np.ndarray:
+    """The acceleration setpoint cannot push past the velocity limits. While it speeds the vehicle
+    up (its horizontal part has a component along the velocity), that part is scaled to at most
+    (limit - speed) / ACC_FF_EASE_S, so to zero at the limit; the vertical part likewise towards
+    MPC_Z_VEL_MAX_UP/DN. Scaling, not projecting, keeps the velocity's direction out of it: a
+    projection's gain grows as 1/speed and shook the vehicle sideways. PX4 adds the setpoint
+    unbounded (PositionControl::_velocityControl: only the tilt limits it), which let a 1e30 m/s^2
+    setpoint fly at the tilt limit's terminal speed, far past MPC_XY_VEL_MAX: stricter than PX4
+    on purpose. A setpoint within ACC_FF_MAX_MPS2 well below the limits is unchanged."""
+    peak = np.abs(acc).max(axis=1)
+    acc = acc * np.where(peak > ACC_FF_MAX_MPS2, ACC_FF_MAX_MPS2 / np.maximum(peak, 1e-12), 1.0)[:, None]
+    speed = np.sqrt((vel[:, :2] ** 2).sum(axis=1))
+    room = np.maximum(speed_xy - speed, 0.0) / ACC_FF_EASE_S
+    norm = np.sqrt((acc[:, :2] ** 2).sum(axis=1))
+    speeding_up = acc[:, 0] * vel[:, 0] + acc[:, 1] * vel[:, 1] > 0.0
+    scale = np.where(speeding_up & (norm > room), room / np.maximum(norm, 1e-12), 1.0)
+    out = np.empty_like(acc)
+    out[:, 0] = acc[:, 0] * scale
+    out[:, 1] = acc[:, 1] * scale
+    up_room = np.maximum(speed_up + vel[:, 2], 0.0) / ACC_FF_EASE_S  # NED: climbing is negative
+    down_room = np.maximum(speed_dn - vel[:, 2], 0.0) / ACC_FF_EASE_S
+    out[:, 2] = np.minimum(np.maximum(acc[:, 2], -up_room), down_room)
+    return out
 
 
 def _clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -163,9 +202,7 @@ class CascadedController:
         """Position loop: velocity each vehicle should fly now, within its speed limits."""
         pos_err = sp.pos_ned_m - s.pos_ned_m
         ff = np.nan_to_num(sp.vel_ned_mps)
-        speed_xy = np.minimum(sp.speed_xy_mps, g.vel_xy_max_mps)
-        speed_up = np.minimum(sp.speed_up_mps, g.vel_up_max_mps)
-        speed_dn = np.minimum(sp.speed_down_mps, g.vel_down_max_mps)
+        speed_xy, speed_up, speed_dn = _speed_limits(sp, g)
         acc_xy, jerk = self._traj_limits(sp, g)
 
         # Horizontal: P near the target, a braking profile sqrt(2 a d) far away (auto modes' smooth
@@ -230,7 +267,8 @@ class CascadedController:
         flying = sp.motors == MOTORS_FLYING
         if outer or self._vel_des is None:
             self._vel_des = self.velocity_demand(s, sp, g)
-            self._acc_sp = np.where(np.isnan(sp.acc_ned_mps2), 0.0, sp.acc_ned_mps2)
+            self._acc_sp = _limit_acc_feedforward(np.where(np.isnan(sp.acc_ned_mps2), 0.0, sp.acc_ned_mps2),
+                                                  s.vel_ned_mps, *_speed_limits(sp, g))
             self._yawrate_sp = np.where(np.isnan(sp.yawrate_radps), 0.0, sp.yawrate_radps)
             self._kp = np.column_stack([g.xy_vel_p, g.xy_vel_p, g.z_vel_p])
             self._ki = np.column_stack([g.xy_vel_i, g.xy_vel_i, g.z_vel_i])

@@ -22,12 +22,11 @@ import socket
 import time
 from collections.abc import Callable
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.signing import SignedMAVLink, sign_frame
 
-from . import streams
+from . import offboard_input, streams
 from . import telemetry as tm
 from .commands import CommandTable
 from .errors import SimError
@@ -35,11 +34,10 @@ from .fleet import Fleet, FleetConfig
 from .ftp import FtpServer
 from .payload import COMPID as PAYLOAD_COMPID
 from .payload import PayloadComponent
-from .physics import yaw_from_quat
 from .ports import API_PORT_BASE, GCS_PORT, api_port
 from .protocols import MissionService, ParamService
 from .signing import VehicleSigning
-from .vehicle import OffboardTarget, Outcome, Vehicle
+from .vehicle import Outcome, Vehicle
 from .world import World
 
 M = mavlink
@@ -54,11 +52,17 @@ class Endpoint:
     """One UDP socket of one vehicle, with its own parser, streams and sequence numbers.
 
     It sends to its configured remote and to every peer that sent it a valid MAVLink message
-    in the last PEER_TIMEOUT_S (so QGroundControl and MAVProxy can share a link). Garbage
-    never makes its sender a peer.
+    for this system in the last PEER_TIMEOUT_S (so QGroundControl and MAVProxy can share a link).
+    Garbage, or a frame for another system, never makes its sender a peer; at most MAX_PEERS
+    besides the configured remote (which is always kept), the longest silent one giving way, so a
+    sender spraying from many ports cannot make the vehicle reflect its telemetry to all of them.
     """
 
     PEER_TIMEOUT_S = 10.0
+    MAX_PEERS = 8
+    # PX4's MavlinkReceiver tracks at most MAX_REMOTE_COMPONENTS (16) senders per link, first come,
+    # never evicted ("Max remote components of 16 used up"); forwarding routes by that table.
+    MAX_SEEN = 16
 
     def __init__(self, name: str, sysid: int, default_remote: tuple[str, int], bind_host: str,
                  clock: Callable[[], float] = time.monotonic, bind_port: int = 0, mode: str = streams.GCS,
@@ -108,10 +112,18 @@ class Endpoint:
         self.set_interval(msgid, 1.0 / hz if hz > 0 else 0.0)
 
     def heard_from(self, addr: tuple[str, int]) -> None:
+        if addr == self.default_remote:
+            return  # a destination anyway
         new = addr not in self.peers
+        if new and len(self.peers) >= self.MAX_PEERS:
+            del self.peers[min(self.peers, key=self.peers.__getitem__)]
         self.peers[addr] = self.clock()
         if new:
             self._refresh_destinations()
+
+    def note_component(self, sysid: int, compid: int) -> None:
+        if len(self.seen) < self.MAX_SEEN:
+            self.seen.add((sysid, compid))
 
     def expire_peers(self) -> None:
         now = self.clock()
@@ -303,8 +315,9 @@ class VehicleLink:
                 ep.bad += 1
                 continue
             ep.received += 1
-            ep.heard_from(addr)
-            ep.seen.add((msg.get_srcSystem(), msg.get_srcComponent()))
+            ep.note_component(msg.get_srcSystem(), msg.get_srcComponent())
+            if self._for_this_system(msg):
+                ep.heard_from(addr)
             self._forward(ep, msg)
             try:
                 if self.payload is not None and self.payload.addressed(msg):
@@ -333,9 +346,11 @@ class VehicleLink:
                 raw = raw or bytes(msg.get_msgbuf())
                 other.send_raw(raw)
 
+    def _for_this_system(self, msg: M.MAVLink_message) -> bool:
+        return getattr(msg, "target_system", 0) in (0, self.vehicle.sysid)
+
     def _for_us(self, msg: M.MAVLink_message) -> bool:
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, self.vehicle.sysid):
+        if not self._for_this_system(msg):
             return False
         comp = getattr(msg, "target_component", 0)
         return comp in (0, 1, M.MAV_COMP_ID_MISSIONPLANNER)
@@ -391,60 +406,15 @@ class VehicleLink:
             ep.send(follow)
         self.server.flush_one(self)
 
-    # offboard
+    # offboard: decoded and checked in offboard_input.py
     def _handle_SET_POSITION_TARGET_LOCAL_NED(self, msg, ep: Endpoint) -> None:
-        v = self.vehicle
-        mask = msg.type_mask
-        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        for bit, arr, axis in ((1, pos, 0), (2, pos, 1), (4, pos, 2), (8, vel, 0), (16, vel, 1), (32, vel, 2),
-                               (64, acc, 0), (128, acc, 1), (256, acc, 2)):
-            if mask & bit:
-                arr[axis] = math.nan
-        frame = msg.coordinate_frame
-        if frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD):
-            yaw = float(yaw_from_quat(v.fleet.state.quat_wxyz[v.index:v.index + 1])[0])
-            c, s = math.cos(yaw), math.sin(yaw)
-            for arr in (pos, vel, acc):
-                arr[0], arr[1] = c * arr[0] - s * arr[1], s * arr[0] + c * arr[1]
-            pos = pos + v.pos_local
-        elif frame == M.MAV_FRAME_LOCAL_OFFSET_NED:
-            pos = pos + v.pos_local
-        elif frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
-            return
-        yaw = math.nan if mask & 1024 else float(msg.yaw)
-        yawrate = math.nan if mask & 2048 else float(msg.yaw_rate)
-        v.set_offboard_target(OffboardTarget(pos, vel, acc, yaw, yawrate, v.now_s))
+        offboard_input.local_ned(self.vehicle, msg)
 
     def _handle_SET_POSITION_TARGET_GLOBAL_INT(self, msg, ep: Endpoint) -> None:
-        v = self.vehicle
-        mask = msg.type_mask
-        pos = np.full(3, math.nan)
-        if not mask & 7:
-            alt = msg.alt + (v.home_alt_amsl_m if msg.coordinate_frame != M.MAV_FRAME_GLOBAL_INT else 0.0)
-            pos = np.array(v.to_local(msg.lat_int / 1e7, msg.lon_int / 1e7, alt))
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        if mask & 56:
-            vel[:] = math.nan
-        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        if mask & 448:
-            acc[:] = math.nan
-        yaw = math.nan if mask & 1024 else float(msg.yaw)
-        yawrate = math.nan if mask & 2048 else float(msg.yaw_rate)
-        v.set_offboard_target(OffboardTarget(pos, vel, acc, yaw, yawrate, v.now_s))
+        offboard_input.global_int(self.vehicle, msg)
 
     def _handle_SET_ATTITUDE_TARGET(self, msg, ep: Endpoint) -> None:
-        v = self.vehicle
-        if msg.type_mask & 128:  # attitude ignored: rate-only control is not emulated
-            return
-        q = np.array(msg.q, dtype=float)
-        norm = float(np.linalg.norm(q))
-        if not math.isfinite(norm) or norm < 1e-6:
-            return
-        nan3 = np.full(3, math.nan)
-        v.set_offboard_target(OffboardTarget(nan3, nan3.copy(), nan3.copy(), math.nan, math.nan, v.now_s,
-                                             attitude_quat=q / norm, thrust=float(np.clip(msg.thrust, 0, 1))))
+        offboard_input.attitude_target(self.vehicle, msg)
 
     # missions
     def _handle_MISSION_COUNT(self, msg, ep):
@@ -504,7 +474,7 @@ class SimServer:
         gcs_port: int = GCS_PORT,
         api_host: str = "127.0.0.1",
         api_port_base: int = API_PORT_BASE,
-        bind_host: str = "0.0.0.0",
+        bind_host: str = "127.0.0.1",
         clock: Callable[[], float] | None = None,
         local_port_base: tuple[int, int] = (0, 0),
         payload: bool = True,

@@ -140,6 +140,26 @@ class Rejection:
     statustext: str | None = "IGN MISSION_ITEM: Invalid item"
 
 
+def _value_result(it: MissionItem) -> int:
+    """MAV_MISSION_ACCEPTED, or the INVALID_PARAMn naming the first value that is not a number or
+    not a place. PX4's parser stores any (mavlink_mission.cpp parse_mavlink_mission_item); the
+    emulator refuses an infinite parameter, a latitude past +-90 or a longitude past +-180 (degE7
+    integers reach +-214 degrees). NaN keeps its meaning ('unset', 'hold the current altitude')."""
+    params = (it.param1, it.param2, it.param3, it.param4)
+    for k, value in enumerate(params):
+        if math.isinf(value):
+            return M.MAV_MISSION_INVALID_PARAM1 + k
+    if math.isinf(it.z):
+        return M.MAV_MISSION_INVALID_PARAM7
+    if it.frame in GLOBAL_FRAMES:
+        lat, lon = it.lat_lon_deg()
+        if abs(lat) > 90.0:
+            return M.MAV_MISSION_INVALID_PARAM5_X
+        if abs(lon) > 180.0:
+            return M.MAV_MISSION_INVALID_PARAM6_Y
+    return M.MAV_MISSION_ACCEPTED
+
+
 def _parse_result(it: MissionItem) -> int:
     """MAV_MISSION_ACCEPTED if PX4's parser takes the item, else the result it acks with."""
     if it.frame in GLOBAL_FRAMES:
@@ -163,6 +183,9 @@ def check_upload(items: list[MissionItem], mission_type: int = M.MAV_MISSION_TYP
         result = _parse_result(it)
         if result != M.MAV_MISSION_ACCEPTED:
             return Rejection(result, f"item {it.seq}: command {it.command} in frame {it.frame} not supported")
+        result = _value_result(it)
+        if result != M.MAV_MISSION_ACCEPTED:
+            return Rejection(result, f"item {it.seq}: a value is not a number or not a place")
         if mission_type == M.MAV_MISSION_TYPE_MISSION and (
                 it.command in FENCE_COMMANDS or it.command == M.MAV_CMD_NAV_RALLY_POINT):
             return Rejection(M.MAV_MISSION_ERROR, f"item {it.seq}: fence or rally item in a mission", None)

@@ -7,6 +7,7 @@ Every parameter listed here drives behaviour; none is decorative.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -150,8 +151,8 @@ class ParamStore:
         if name in READ_ONLY and not allow_read_only:
             raise SimError(f"parameter {name} is read only")
         value = float(value)
-        if value != value:  # NaN
-            raise SimError(f"parameter {name}: NaN is not a value")
+        if not math.isfinite(value):  # NaN, or an infinity that clamping would turn into the maximum
+            raise SimError(f"parameter {name}: {value} is not a value")
         value = min(max(value, spec.minimum), spec.maximum)
         if spec.kind == INT32:
             value = float(int(round(value)))

@@ -8,6 +8,7 @@ of silence and gives up after 5 retries.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 
@@ -23,6 +24,7 @@ MAX_RETRIES = 5
 MAX_ITEMS = 2000
 
 PARAM_TYPE = {INT32: M.MAV_PARAM_TYPE_INT32, "FLOAT": M.MAV_PARAM_TYPE_REAL32}
+UNKNOWN_INT32 = 0x7FFFFFFF  # what a NaN coordinate (a legacy float item's 'unset') downloads as
 
 
 def encode_param_value(kind: str, value: float) -> float:
@@ -60,11 +62,15 @@ def item_int_message(item: mi.MissionItem, target: tuple[int, int]) -> M.MAVLink
     if item.frame in mi.LOCAL_FRAMES:
         x, y = int(round(float(item.x) * 1e4)), int(round(float(item.y) * 1e4))
     else:
-        x, y = int(item.x), int(item.y)
+        x, y = (UNKNOWN_INT32 if math.isnan(v) else int(v) for v in (item.x, item.y))
     return M.MAVLink_mission_item_int_message(
         target[0], target[1], item.seq, item.frame, item.command, item.current, item.autocontinue,
         item.param1, item.param2, item.param3, item.param4, x, y, item.z, item.mission_type,
     )
+
+
+def _deg_e7(deg: float) -> int | float:
+    return deg if math.isnan(deg) else int(round(deg * 1e7))
 
 
 def item_float_message(item: mi.MissionItem, target: tuple[int, int]) -> M.MAVLink_message:
@@ -148,10 +154,16 @@ class MissionService:
                                   item.param1, item.param2, item.param3, item.param4, msg.x / 1e4, msg.y / 1e4,
                                   item.z, mtype)
         if not is_int and item.frame in mi.GLOBAL_FRAMES:
-            # Legacy float items: keep degE7 like everything else.
+            if math.isinf(msg.x) or math.isinf(msg.y) or math.isnan(msg.x) != math.isnan(msg.y):
+                # Not a place and not 'unset': the transfer ends on it, as a refused upload does.
+                self.upload = None
+                self.vehicle._say(M.MAV_SEVERITY_CRITICAL, "IGN MISSION_ITEM: Invalid item")
+                bad = M.MAV_MISSION_INVALID_PARAM6_Y if math.isfinite(msg.x) else M.MAV_MISSION_INVALID_PARAM5_X
+                return [self._ack(peer, target, bad, mtype)]
+            # Legacy float items: keep degE7 like everything else (NaN, 'hold where it is', as it is).
             item = mi.MissionItem(item.seq, item.frame, item.command, item.current, item.autocontinue,
-                                  item.param1, item.param2, item.param3, item.param4, int(round(msg.x * 1e7)),
-                                  int(round(msg.y * 1e7)), item.z, mtype)
+                                  item.param1, item.param2, item.param3, item.param4, _deg_e7(msg.x),
+                                  _deg_e7(msg.y), item.z, mtype)
         up.items.append(item)
         up.retries = 0
         if len(up.items) < up.count:
@@ -236,8 +248,8 @@ class ParamService:
             return []
         try:
             params.set(name, decode_param_value(msg.param_type, msg.param_value, spec.kind))
-        except Exception as exc:  # read-only or NaN: say why, echo the unchanged value
-            self.vehicle._say(M.MAV_SEVERITY_WARNING, str(exc))
+        except Exception as exc:  # read-only, NaN or infinite: say why (rate-limited), echo the unchanged value
+            self.vehicle.refusals("PARAM_SET", str(exc))
         return [(None, param_value_message(params, name))]  # None: every link, as PX4 broadcasts
 
     def poll(self) -> list[Reply]:

@@ -20,6 +20,7 @@ from . import mission as mi
 from .arming import arming_failure
 from .controller import MOTORS_FLYING, MOTORS_IDLE, MOTORS_OFF
 from .fence_guard import FenceGuard
+from .input_checks import SETPOINT_STOP, RefusalNotices
 from .mission_exec import MissionRunner
 from .modes import FlightMode
 from .params import ParamStore
@@ -81,6 +82,7 @@ class Vehicle:
         self._airborne_since_arm = False
         self._landed_at_s = 0.0
         self.events: list[tuple] = []
+        self.refusals = RefusalNotices(self._say, lambda: self.fleet.time_s)  # bad input, said rate-limited
         self.offboard: OffboardTarget | None = None
         self.home_local = np.zeros(3)  # home in the local frame; the local origin is the spawn point
         self._hold_ned: np.ndarray | None = None
@@ -290,6 +292,17 @@ class Vehicle:
 
     def set_offboard_target(self, target: OffboardTarget) -> None:
         self.offboard = target
+
+    def refuse_setpoint(self, action: str, text: str) -> None:
+        """A setpoint PX4 would not fly (input_checks.setpoint_problem). 'stop' flies PX4's
+        failsafe setpoint instead, zero velocity (MulticopterPositionControl
+        generateFailsafeSetpoint); the stream's age is kept, so bad setpoints alone still end in
+        the offboard-loss failsafe. Before a first good setpoint there is nothing to stop."""
+        self.refusals("setpoint", text)
+        old = self.offboard
+        if action == SETPOINT_STOP and old is not None:
+            nan3 = np.full(3, math.nan)
+            self.offboard = OffboardTarget(nan3, np.zeros(3), nan3.copy(), math.nan, math.nan, old.received_s)
 
     def _offboard_fresh(self) -> bool:
         return self.offboard is not None and self.now_s - self.offboard.received_s <= self.params["COM_OF_LOSS_T"]

@@ -34,13 +34,15 @@ services:
         restart: true  # a re-created service may have a new address: resolve it again
     # The emulator sends to --gcs-host as given, datagram by datagram: a host name would mean a DNS
     # lookup per packet, and once the service answers from its IP every vehicle would send twice.
-    # So the name is resolved once, here, to the service's address.
+    # So the name is resolved once, here, to the service's address. The vehicles bind 127.0.0.1 unless
+    # told: in its own container the fleet must bind 0.0.0.0 to reach the service and be answered.
     entrypoint: ["/bin/sh", "-c"]
     command:
       - >-
         gcs=$$(getent ahostsv4 service | awk 'NR == 1 {print $$1}');
         [ -n "$$gcs" ] || { echo "sim: cannot resolve the host 'service'" >&2; exit 1; };
-        exec uavcluster sim --vehicles 5 --world demo --gcs-host "$$gcs" --gcs-port 14550 --param BAT1_CAPACITY=10000
+        exec uavcluster sim --vehicles 5 --world demo --gcs-host "$$gcs" --gcs-port 14550 --bind-host 0.0.0.0
+        --param BAT1_CAPACITY=10000
     restart: unless-stopped
 
 volumes:

@@ -77,14 +77,17 @@ def test_offboard_needs_a_setpoint_stream_and_its_loss_triggers_the_failsafe_on_
     # and a vehicle ignoring the parameter (failing after its default 1 s) fails the lower bound.
     gcs.set_param(1, "COM_OF_LOSS_T", 2.0)
     gcs.set_param(1, "COM_OBL_RC_ACT", 5, int32=True)  # hold
-    # Heartbeats at 20 Hz, so the moment of the mode change is seen within 50 ms.
-    assert gcs.command(1, 511, m.MAVLINK_MSG_ID_HEARTBEAT, 50_000).result == m.MAV_RESULT_ACCEPTED
+    # PX4 keeps the heartbeat at its fixed rate (SET_MESSAGE_INTERVAL for it fails), so the moment of
+    # the mode change is timed by the failsafe's STATUSTEXT, sent as the mode changes.
+    assert gcs.command(1, 511, m.MAVLINK_MSG_ID_HEARTBEAT, 50_000).result == m.MAV_RESULT_FAILED
     stream_setpoints(gcs, 0.5, POSITION_MASK, (0.0, 0.0, -8.0))
     assert gcs.set_mode(1, OFFBOARD).result == m.MAV_RESULT_ACCEPTED
     last_setpoint = stream_setpoints(gcs, 2.0, POSITION_MASK, (0.0, 0.0, -8.0))
     assert gcs.mode() == (OFFBOARD, 0)
-    hb = gcs.recv("HEARTBEAT", 10, cond=lambda h: (h.custom_mode >> 16) & 0xFF != OFFBOARD)
+    lost = gcs.recv("STATUSTEXT", 10, cond=lambda s: "offboard signal lost" in s.text)
     lost_after = time.monotonic() - last_setpoint
+    assert lost is not None
+    hb = gcs.recv("HEARTBEAT", 10, cond=lambda h: (h.custom_mode >> 16) & 0xFF != OFFBOARD)
     assert hb is not None
     assert ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) == (AUTO, LOITER)
     # COM_OF_LOSS_T is 2 s of vehicle time, timed from the last send (not from a later read, which a
@@ -343,7 +346,6 @@ def test_low_battery_returns_home(gcs_and_sim):
     gcs.set_param(1, "BAT1_CAPACITY", 150.0)  # mAh: about 30 s of hover
     gcs.set_param(1, "BAT_EMERGEN_THR", 0.03)
     gcs.set_param(1, "RTL_RETURN_ALT", 12.0)
-    assert gcs.command(1, 511, m.MAVLINK_MSG_ID_HEARTBEAT, 50_000).result == m.MAV_RESULT_ACCEPTED
     gcs.arm_and_takeoff(1, 10.0)
     warn = gcs.recv("STATUSTEXT", 60, cond=lambda s: "Battery critical" in s.text)
     assert warn is not None
