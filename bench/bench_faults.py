@@ -11,9 +11,15 @@ loopback ports), injects one kind of fault and measures what the officer would s
                   whether a dust survey still flies afterwards.
   cpu_starvation  a dust survey and a patrol with busy-loop processes beside the fleet: landing distance
                   from home of every vehicle.
+  lossy           a dust survey, water sampling and a patrol on a clean link, then through
+                  bench/lossy_relay.py (--loss each way, 0..--jitter-ms delay): done, sample ratio
+                  against the clean run, first setpoint, minimum separation (sampled from /vehicles).
+  signing         an emulated vehicle with a MAVLink 2 signing key: unsigned, forged and replayed
+                  ARM commands obeyed (bench/signing_probe.py), a signed ARM as the control.
 
-Goals (issue 12): 0 phantom vehicles and 0 corrupted fields; 0 missions lost and 0 duplicated samples;
-every landing within 3 m of home.
+Goals (issue 12): 0 phantom vehicles and 0 corrupted fields; 0 unsigned commands accepted with signing
+on; lossy-link missions done with >= 95 % of a clean run's samples and the first setpoint <= 5 s; 0
+missions lost and 0 duplicated samples; every landing within 3 m of home.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from pathlib import Path
 
 from . import fault_sections
 
-SECTIONS = ("service_kill", "mavlink_fuzz", "cpu_starvation")
+SECTIONS = ("lossy", "service_kill", "mavlink_fuzz", "signing", "cpu_starvation")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kills", type=int, default=5, help="service_kill: SIGKILLs (one per water survey)")
     p.add_argument("--datagrams", type=int, default=20000, help="mavlink_fuzz: datagrams sent")
     p.add_argument("--hogs", type=int, default=2, help="cpu_starvation: busy-loop processes beside the fleet")
+    p.add_argument("--loss", type=float, default=0.3, help="lossy: drop probability each way")
+    p.add_argument("--jitter-ms", type=float, default=100.0, help="lossy: uniform delay 0..this per datagram")
+    p.add_argument("--lossy-speedup", type=float, default=2.0,
+                   help="lossy: emulator speedup (the link's delays are wall-clock, so they weigh more when faster)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--workdir", help="keep the stacks' logs and databases here (default: a temporary directory)")
     p.add_argument("--json", action="store_true")
@@ -56,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
             t0 = time.monotonic()
             if name == "service_kill":
                 out = fault_sections.service_kill(workdir, args.vehicles, args.speedup, args.kills, args.seed)
+            elif name == "lossy":
+                out = fault_sections.lossy(workdir, args.vehicles, args.lossy_speedup, args.loss, args.jitter_ms,
+                                           args.seed)
+            elif name == "signing":
+                out = fault_sections.signing(workdir, args.seed)
             elif name == "mavlink_fuzz":
                 out = fault_sections.mavlink_fuzz(workdir, args.vehicles, args.speedup, args.datagrams, args.seed)
             else:

@@ -14,7 +14,9 @@ import pymap3d
 from sqlalchemy import create_engine, select
 
 from api.db import Sample
+from autopilot_sim.ports import api_port, free_port_plan
 
+from .api_stack import EmulatorProcess, free_udp_port
 from .fault_runs import DEMO_WORLD, FaultStack, MissionRun, fault_stack, fly, wait_idle, watch_mission
 from .mavlink_fuzz import FuzzTargets, corrupted_fields, send_fuzz
 
@@ -164,3 +166,56 @@ def cpu_starvation(workdir: Path, vehicles: int, speedup: float, hogs: int, kind
     return {"hogs": hogs, "vehicles": vehicles, "speedup": speedup, "flights": flights,
             "max_landing_error_m": None if not worst or any(math.isnan(e) for e in worst) else max(worst),
             "emulator_crashes": crashes}
+
+
+def lossy(workdir: Path, vehicles: int, speedup: float, loss: float, jitter_ms: float, seed: int,
+          kinds: tuple[str, ...] = ("dust", "water", "patrol")) -> dict:
+    """Each mission flown on a clean link, then through a relay that drops `loss` of the datagrams each
+    way and delays the rest by 0-`jitter_ms` ms (both stacks started the same way, the lossy one with the
+    relay in place from the start, as a deployment on a bad radio link would be)."""
+    from .lossy_relay import LossyRelay
+
+    clean: dict[str, MissionRun] = {}
+    with fault_stack(workdir / "lossy_clean", vehicles, speedup) as stack:
+        for kind in kinds:
+            clean[kind] = fly(stack, kind)
+    relays: list[LossyRelay] = []
+
+    @contextlib.contextmanager
+    def relay_link(service_port: int):
+        with LossyRelay(("127.0.0.1", service_port), loss, (0.0, jitter_ms / 1e3), seed) as relay:
+            relays.append(relay)
+            yield relay.port
+
+    out: dict = {"loss": loss, "jitter_ms": [0.0, jitter_ms], "vehicles": vehicles, "speedup": speedup}
+    with fault_stack(workdir / "lossy", vehicles, speedup, link=relay_link, ready_timeout_s=240.0) as stack:
+        for kind in kinds:
+            run = fly(stack, kind)
+            ref = clean[kind]
+            out[kind] = {"done": run.status == "done", "status": run.status, "samples": run.samples,
+                         "clean_samples": ref.samples, "clean_status": ref.status,
+                         "sample_ratio": round(run.samples / ref.samples, 3) if ref.samples else None,
+                         "first_setpoint_s": run.to_json()["first_setpoint_s"],
+                         "clean_first_setpoint_s": ref.to_json()["first_setpoint_s"],
+                         "min_separation_m": run.to_json()["min_separation_m"],
+                         "wall_s": round(run.wall_s, 1), **({"message": run.message} if run.message else {})}
+        out["emulator_crashes"] = stack.emulator_crashes()
+    out["relay"] = relays[0].stats.as_dict() if relays else None
+    return out
+
+
+def signing(workdir: Path, seed: int) -> dict:
+    """An emulated vehicle with a signing key: how many unsigned, forged (wrong key) and replayed
+    ARMs it obeys (bench/signing_probe.py), with a correctly signed ARM as the control."""
+    from .signing_probe import measure_signing
+
+    key = random.Random(seed).randbytes(32)
+    workdir.mkdir(parents=True, exist_ok=True)
+    base, _ = free_port_plan(1)
+    sim = EmulatorProcess(1, 1.0, free_udp_port(), base, workdir / "signing_sim.log", DEMO_WORLD,
+                          extra_args=["--signing-key", key.hex()])
+    sim.start()
+    try:
+        return {"key": "random 32 bytes (seeded)", **measure_signing(api_port(0, base), key, sysid=1, attempts=3)}
+    finally:
+        sim.stop()
