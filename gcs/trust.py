@@ -4,6 +4,8 @@ A vehicle is admitted only if its system id is allowed (configuration, never a d
 it is bound to the link and address its autopilot's first HEARTBEAT came from (trust on first
 use). A frame that claims a bound system id from another sender is dropped, unless pymavlink
 verified its MAVLink 2 signature with the link's key (then the binding moves to that sender).
+A vehicle's other components (payload, camera) share its binding: PX4 forwards their traffic
+from its own address.
 
 A vehicle that legitimately moves (a serial radio reconnects, a companion restarts its router
 on a new port) is re-bound once its old sender has been silent for `rebind_silence_s` and the
