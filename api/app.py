@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, Literal
@@ -16,7 +17,7 @@ from fastapi import APIRouter, Depends, FastAPI, Query, Request, Security, WebSo
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mission.plan import qgc_plan
 from mission.spec import KINDS, MissionSpec
@@ -24,14 +25,34 @@ from mission.spec import KINDS, MissionSpec
 from .auth import AuthError, Principal
 from .body_limit import DEFAULT_MAX_BODY_BYTES, BodyLimitMiddleware
 from .records import MISSION_STATUSES
-from .responses import COMMAND, MAX_ROW_ID, READ, MissionId, MissionRef, VehicleId, WatershedName, errors, media
-from .service import FLEET_ACTIONS, Service, ServiceError, ServiceSettings
+from .responses import (
+    COMMAND,
+    MAX_ROW_ID,
+    READ,
+    MissionId,
+    MissionRef,
+    OfficerName,
+    VehicleId,
+    WatershedName,
+    errors,
+    media,
+)
+from .service import Service, ServiceError, ServiceSettings
+
+WS_AUTH_CHECK_S = 0.25  # with the 0.5 s token cache: a revoked socket closes within 0.75 s
+
+
+def _goto_schema(schema: dict) -> None:
+    # what _goto_needs_a_point checks, published: a goto names its point
+    schema["if"] = {"properties": {"action": {"const": "goto"}}, "required": ["action"]}
+    schema["then"] = {"required": ["latitude_deg", "longitude_deg"],
+                      "properties": {"latitude_deg": {"type": "number"}, "longitude_deg": {"type": "number"}}}
 
 
 class FleetCommand(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_goto_schema)
 
-    action: Literal["arm", "disarm", "takeoff", "land", "rtl", "hold", "formation"]
+    action: Literal["arm", "disarm", "takeoff", "land", "rtl", "hold", "formation", "goto"]
     vehicles: list[Annotated[int, Field(ge=1, le=250)]] = Field(..., min_length=1, max_length=250)
     altitude_m: float | None = Field(None, ge=2.0, le=120.0, description="takeoff / formation altitude")
     shape: Literal["line", "wedge", "column", "circle", "grid"] = "wedge"
@@ -40,6 +61,14 @@ class FleetCommand(BaseModel):
     speed_mps: float = Field(3.0, ge=0.0, le=12.0)
     duration_s: float = Field(30.0, gt=0.0, le=3600.0)
     avoidance: Literal["filter", "mpc"] = Field("filter", description="formation: safety filter or DCBF-MPC")
+    latitude_deg: float | None = Field(None, ge=-90.0, le=90.0, description="goto: where the group's centre goes")
+    longitude_deg: float | None = Field(None, ge=-180.0, le=180.0)
+
+    @model_validator(mode="after")
+    def _goto_needs_a_point(self):
+        if self.action == "goto" and (self.latitude_deg is None or self.longitude_deg is None):
+            raise ValueError("goto: give latitude_deg and longitude_deg")
+        return self
 
 
 def _validation_message(exc: RequestValidationError) -> str:
@@ -99,6 +128,23 @@ Observer = Annotated[Principal, Depends(principal)]
 Commander = Annotated[Principal, Depends(commander)]
 
 
+async def _wait_authorised(ws: WebSocket, svc: Service, header: str | None, period_s: float) -> bool:
+    """Wait period_s, checking the socket's token every WS_AUTH_CHECK_S: a token revoked meanwhile
+    closes the socket (4401, the WebSocket twin of HTTP 401) instead of streaming on. False if closed."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + period_s
+    while True:
+        try:
+            svc.authenticate(header)
+        except AuthError as exc:
+            await ws.close(code=4401, reason=exc.message[:120])
+            return False
+        left = deadline - loop.time()
+        if left <= 0:
+            return True
+        await asyncio.sleep(min(left, WS_AUTH_CHECK_S))
+
+
 def create_app(settings: ServiceSettings, service: Service | None = None,
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """The app; a request body above max_body_bytes gets a 413 before it is parsed."""
@@ -156,7 +202,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
     # -- missions ----------------------------------------------------------------------------------
     @v1.post("/missions", status_code=201, tags=["missions"], responses=errors(*COMMAND, 503))
     async def create_mission(spec: Annotated[MissionSpec, Field(discriminator="type")], who: Commander) -> dict:
-        return svc.submit(spec, who, asyncio.get_running_loop().time())
+        return await svc.submit(spec, who, asyncio.get_running_loop().time())
 
     @v1.get("/missions", tags=["missions"], responses=errors(*READ))
     def list_missions(_who: Observer, status: Literal[MISSION_STATUSES] | None = None,
@@ -235,9 +281,11 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
 
     @v1.post("/fleet/commands", tags=["fleet"], responses=errors(*COMMAND, 404, 503))
     async def fleet_command(cmd: FleetCommand, who: Commander) -> dict[str, Any]:
-        assert cmd.action in FLEET_ACTIONS
-        params = cmd.model_dump(exclude={"action", "vehicles"})
-        if cmd.action != "formation":
+        params = cmd.model_dump(exclude={"action", "vehicles", "latitude_deg", "longitude_deg"})
+        if cmd.action == "goto":
+            params = {"latitude_deg": cmd.latitude_deg, "longitude_deg": cmd.longitude_deg,
+                      "altitude_m": cmd.altitude_m, "speed_mps": cmd.speed_mps}
+        elif cmd.action != "formation":
             params = {"altitude_m": cmd.altitude_m} if cmd.action == "takeoff" else {}
         outcomes = await svc.fleet_command(cmd.action, cmd.vehicles, who, **params)
         return {"action": cmd.action, "outcomes": {str(s): o for s, o in outcomes.items()}}
@@ -245,6 +293,14 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
     @v1.get("/audit", tags=["system"], responses=errors(401, 403, 422))
     def audit(_who: Commander, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
         return svc.audit_log(limit)
+
+    @v1.post("/officers/{name}/revoke", tags=["system"], responses=errors(401, 403, 404, 422))
+    def revoke_officer(name: OfficerName, who: Commander) -> dict:
+        """Revoke an officer's token at once: its requests get 401 and its telemetry sockets close."""
+        if not svc.revoke(name):
+            raise ServiceError(404, f"no officer {name!r}")
+        svc.audit(who, "officer.revoke", name, {}, "revoked")
+        return {"revoked": name}
 
     @v1.websocket("/telemetry")
     async def telemetry(ws: WebSocket, token: str | None = None, rate_hz: float = 2.0):
@@ -255,7 +311,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
             await ws.close(code=1008, reason=exc.message)
             return
         await ws.accept()
-        rate = min(max(rate_hz, 0.2), 20.0)
+        rate = min(max(rate_hz, 0.2), 20.0) if math.isfinite(rate_hz) else 2.0
         seen = svc.alerts[-1]["seq"] if svc.alerts else 0  # alerts raised from now on
         try:
             while True:
@@ -265,7 +321,8 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
                                     "missions": [{"id": mid, "progress": run.recorder.fraction}
                                                  for mid, run in svc.running.items()],
                                     "alerts": fresh})
-                await asyncio.sleep(1.0 / rate)
+                if not await _wait_authorised(ws, svc, header, 1.0 / rate):
+                    return
         except (WebSocketDisconnect, RuntimeError):
             return
 

@@ -19,6 +19,7 @@ MAX_SYSID = 255  # MAVLink system ids are one byte
 MissionId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="mission id")]
 VehicleId = Annotated[int, Path(ge=1, le=MAX_SYSID, description="MAVLink system id of the vehicle")]
 MissionRef = Annotated[int, Query(ge=1, le=MAX_ROW_ID, description="mission id")]
+OfficerName = Annotated[str, Path(min_length=1, max_length=80, description="officer name")]
 WatershedName = Annotated[str, Path(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.-]+$")]  # as WaterSpec
 
 

@@ -64,6 +64,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="system ids that may become vehicles, e.g. 1-250 or 1,2,5-8 (serve: "
                         f"{DEFAULT_ALLOWED_VEHICLES}; up: 1..--vehicles); a frame from any other id is dropped "
                         "and raises an alert")
+    p.add_argument("--max-range-m", type=float, default=3000.0,
+                   help="no mission or fleet command flies farther than this from a vehicle's home (default 3000)")
     p.add_argument("--max-body-bytes", type=int, default=DEFAULT_MAX_BODY_BYTES,
                    help="request bodies above this get a 413 before they are parsed (default 1 MiB)")
     p.add_argument("--log-level", default="warning")
@@ -95,6 +97,8 @@ def add_officer_arguments(p: argparse.ArgumentParser) -> None:
 def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
     import json
 
+    from mission.planner import MissionLimits
+
     from .service import ServiceSettings
 
     if args.map and args.map.startswith("world:"):  # the obstacles of one of the emulator's bundled worlds
@@ -109,7 +113,8 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
     allowed = args.allow_vehicles or _vehicle_ids(DEFAULT_ALLOWED_VEHICLES)
     return ServiceSettings(db_url=args.db, signing_key=signing_key(args), gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
                            time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map,
-                           geofence=fence, allowed_vehicles=allowed)
+                           geofence=fence, allowed_vehicles=allowed,
+                           limits=MissionLimits(max_range_m=args.max_range_m))
 
 
 def signing_key(args: argparse.Namespace) -> bytes | None:

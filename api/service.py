@@ -13,11 +13,9 @@ import contextlib
 import dataclasses
 import logging
 import math
-import multiprocessing
 import time
 from collections import deque
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,7 +36,7 @@ from mission.planner import FleetView, MissionLimits, plan_mission
 from mission.preflight import PAYLOAD, restore_vehicles
 from mission.spec import DustSpec, PatrolSpec, WaterSpec
 
-from .auth import Principal, authenticate, hash_token
+from .auth import Principal, authenticate, hash_token, revoke_officer
 from .db import (
     Artifact,
     AuditEntry,
@@ -53,11 +51,14 @@ from .db import (
 from .fleet_commands import fleet_command
 from .metrics import Metrics
 from .records import DbJournal, DbRecorder, json_safe, mission_json, warm_up
+from .workers import Worker, portable_view, warm_up_planner
 
 log = logging.getLogger("api")
 ACTIVE = ("queued", "planning", "flying", "evaluating")
 FLUSH_PERIOD_S = 0.5
-TOKEN_CACHE_S = 5.0
+# A revoked token keeps working at most this long when another process (`uavcluster officer revoke`)
+# revoked it; a revocation through this service clears the cache at once.
+TOKEN_CACHE_S = 0.5
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
 PARAM_LIST_POLL_S = 2.0  # how often newly heard vehicles are looked for, to fetch their parameter lists
 RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
@@ -107,7 +108,9 @@ class Service:
         self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
         self._frame: FleetFrame | None = None
         self._limits: MissionLimits | None = None
-        self._evaluator: ProcessPoolExecutor | None = None
+        self._evaluator = Worker("evaluation")
+        self._planner = Worker("planning")
+        self._submitting = asyncio.Lock()  # one plan at a time: two must not pick the same idle vehicles
         self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)
         self._flusher: asyncio.Task | None = None
         self._param_lists: asyncio.Task | None = None
@@ -129,9 +132,9 @@ class Service:
             self._restores[sysid] = asyncio.create_task(self._restore_vehicle(None, sysid, None))
         self._flusher = asyncio.create_task(self._flush_loop())
         self._param_lists = asyncio.create_task(self._fetch_param_lists())
-        # Start the evaluation worker now: spawning it imports numpy, scipy and matplotlib (seconds of
+        # Start the workers now: spawning them imports numpy, scipy, shapely and matplotlib (seconds of
         # CPU), better before the first mission than in the middle of the traffic.
-        await self._off_loop(warm_up)
+        await asyncio.gather(self._evaluator.run(warm_up), self._planner.run(warm_up_planner))
 
     async def stop(self) -> None:
         for task in list(self._restores.values()):
@@ -150,8 +153,8 @@ class Service:
                     await task
         self.flush()
         await self.gcs.close()
-        if self._evaluator is not None:
-            self._evaluator.shutdown(cancel_futures=True)
+        self._evaluator.shutdown()
+        self._planner.shutdown()
         self.engine.dispose()
 
     def recover(self) -> int:
@@ -230,6 +233,14 @@ class Service:
         self._principals[key] = (now + TOKEN_CACHE_S, who)
         return who
 
+    def revoke(self, name: str) -> bool:
+        """Revoke an officer's token now: its cached sessions go too, and its open WebSockets close at
+        their next check."""
+        with self.sessions() as s:
+            found = revoke_officer(s, name)
+        self._principals = {k: v for k, v in self._principals.items() if v[1].name != name}
+        return found
+
     # -- audit -------------------------------------------------------------------------------------
     def audit(self, who: Principal | str, action: str, target: str, detail: dict, outcome: str) -> None:
         with self.sessions() as s:
@@ -238,12 +249,18 @@ class Service:
             s.commit()
 
     # -- missions ----------------------------------------------------------------------------------
-    def submit(self, spec: PatrolSpec | DustSpec | WaterSpec, who: Principal, submitted_at: float) -> dict:
+    async def submit(self, spec: PatrolSpec | DustSpec | WaterSpec, who: Principal, submitted_at: float) -> dict:
+        async with self._submitting:
+            return await self._submit(spec, who, submitted_at)
+
+    async def _submit(self, spec: PatrolSpec | DustSpec | WaterSpec, who: Principal, submitted_at: float) -> dict:
         body = spec.model_dump(mode="json")
         try:
             if isinstance(spec, DustSpec) and spec.compare_with is not None:
                 self._check_comparable(spec.compare_with)
-            plan = plan_mission(spec, self.fleet_view(), self.frame(), self.limits())
+            # in the planning worker: a large area takes seconds, which would stall the GCS loop
+            plan = await self._planner.run(plan_mission, spec, portable_view(self.fleet_view()), self.frame(),
+                                           self.limits())
         except MissionValidationError as exc:
             self.audit(who, "mission.create", spec.type, body, f"rejected: {exc}")
             self.metrics.missions_rejected.inc()
@@ -369,11 +386,9 @@ class Service:
         return [a for a in self.alerts if a["seq"] > seq]
 
     async def _off_loop(self, fn, *args):
-        """Run pure evaluation in a worker process: map fitting and PNG rendering take hundreds of
+        """Run pure evaluation in its worker process: map fitting and PNG rendering take hundreds of
         milliseconds, which on the event loop would stall the GCS and every request."""
-        if self._evaluator is None:
-            self._evaluator = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-        return await asyncio.get_running_loop().run_in_executor(self._evaluator, fn, *args)
+        return await self._evaluator.run(fn, *args)
 
     async def _evaluate(self, mission_id: int, plan: MissionPlan) -> Evaluation:
         with self.sessions() as s:

@@ -33,6 +33,9 @@ class MissionLimits:
     max_area_m2: float = 1.0e6
     max_extent_m: float = 3000.0
     max_sites: int = 100
+    # No waypoint farther than this from its vehicle's home: within a police multicopter's link and
+    # battery reach, and a mistyped coordinate 55 km away is refused instead of flown.
+    max_range_m: float = 3000.0
     min_battery: float = 0.3  # fraction
     stale_s: float = 3.0  # a vehicle not heard for this long is not available
     fence_ne: Polygon | None = None  # fleet frame, north/east
@@ -214,8 +217,23 @@ def plan_mission(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame
     for leg in plan.legs:
         leg.home_ne = [float(x) for x in homes[leg.sysid]]
     _add_detours(plan, starts, homes, limits)
+    check_range(plan, homes, limits.max_range_m)
     check_obstacle_clearance(plan, starts, limits, homes)
     return plan
+
+
+def check_range(plan: MissionPlan, homes: Mapping[int, np.ndarray], max_range_m: float) -> None:
+    """Every point a vehicle flies to (its work, its transits, the patrol route) within max_range_m of
+    its home."""
+    for leg in plan.legs:
+        parts = [leg.transit_in, leg.waypoints_ne, leg.transit_out] + ([plan.route_ne] if plan.route_ne else [])
+        pts = np.vstack([np.asarray(p, dtype=float).reshape(-1, 2) for p in parts])
+        if not len(pts):
+            continue
+        far = float(np.max(np.hypot(*(pts - homes[leg.sysid]).T)))
+        if far > max_range_m:
+            raise MissionValidationError(f"vehicle {leg.sysid} would fly {far:.0f} m from its home, above the "
+                                         f"{max_range_m:g} m range limit: move the work closer to the fleet")
 
 
 def _plan(spec: PatrolSpec | DustSpec | WaterSpec, view: FleetView, frame: FleetFrame,

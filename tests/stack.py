@@ -42,6 +42,7 @@ class Service:
     gcs_port: int
     time_scale: float
     log_path: Path
+    extra_args: list[str] = field(default_factory=list)  # more `uavcluster serve` options
     proc: subprocess.Popen | None = None
     logs: list[str] = field(default_factory=list)
 
@@ -56,7 +57,7 @@ class Service:
         obstacle_map.write_text(json.dumps(world_obstacle_map(str(WORLD))))
         cmd = [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port), "--db", self.db_url,
                "--connect", f"udpin://127.0.0.1:{self.gcs_port}", "--time-scale", str(self.time_scale),
-               "--map", str(obstacle_map), "--log-level", "info"]
+               "--map", str(obstacle_map), "--log-level", "info", *self.extra_args]
         log = open(self.log_path, "a")  # noqa: SIM115 - the process owns it until stop()
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                      env={**os.environ, "MAVLINK20": "1"})
@@ -143,9 +144,11 @@ def free_udp_port() -> int:
 
 @contextlib.contextmanager
 def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: str | None = None,
-              link_relay: Callable[[int], contextlib.AbstractContextManager] | None = None) -> Iterator[Stack]:
+              link_relay: Callable[[int], contextlib.AbstractContextManager] | None = None,
+              service_args: list[str] | None = None) -> Iterator[Stack]:
     """link_relay(service_gcs_port): a context manager whose value has `.port`, where the emulator's
-    GCS links send instead of the service (e.g. bench.lossy_relay.LossyRelay)."""
+    GCS links send instead of the service (e.g. bench.lossy_relay.LossyRelay). service_args: more
+    `uavcluster serve` options (a geofence, a range limit)."""
     db_url = db_url or f"sqlite:///{tmp_path / 'uavcluster.db'}"
     commander = officer_token(db_url, "alice", "commander")
     observer = officer_token(db_url, "bob", "observer")
@@ -162,7 +165,7 @@ def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: s
         sim = running.enter_context(run_sim(tmp_path, vehicles, speedup, extra=extra,
                                             gcs_port=None if relay is None else relay.port))
         service = Service(free_tcp_port(), db_url, service_gcs_port or sim.gcs_port, speedup,
-                          tmp_path / "service.log")
+                          tmp_path / "service.log", list(service_args or []))
         try:
             service.start(vehicles, timeout_s=60.0 if relay is None else 180.0)
             yield Stack(sim, service, commander, observer, world_home(), relay)
