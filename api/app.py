@@ -38,6 +38,7 @@ from .responses import (
     media,
 )
 from .service import Service, ServiceError, ServiceSettings
+from .workers import WorkerLost
 
 WS_AUTH_CHECK_S = 0.25  # with the 0.5 s token cache: a revoked socket closes within 0.75 s
 
@@ -170,6 +171,10 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
     async def _auth_error(_request: Request, exc: AuthError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
         return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(WorkerLost)
+    async def _worker_lost(_request: Request, exc: WorkerLost):
+        return JSONResponse({"detail": str(exc)}, status_code=503)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, exc: RequestValidationError):

@@ -35,7 +35,8 @@ _WHY = {
     409: "the mission or vehicle is not in a state that allows this",
     413: "request body above the service's size limit",
     422: "a field is out of range or the request cannot be flown (geometry, fence, range, fleet)",
-    503: "the fleet frame is unknown: no vehicle has reported a home position yet",
+    503: "the fleet frame is unknown (no vehicle has reported a home position yet), or the planning worker "
+         "stopped during the request",
 }
 
 

@@ -13,8 +13,13 @@ import dataclasses
 import multiprocessing
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from mission.planner import FleetView
+
+
+class WorkerLost(RuntimeError):
+    """The worker process died (killed, out of memory) during a job; the next job starts a new one."""
 
 
 class Worker:
@@ -25,7 +30,11 @@ class Worker:
     async def run(self, fn, *args):
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+        except BrokenProcessPool as exc:  # a broken pool refuses every later job: start afresh next time
+            self.shutdown()
+            raise WorkerLost(f"the {self.name} worker stopped during the job; try again") from exc
 
     def shutdown(self) -> None:
         if self._pool is not None:
