@@ -34,8 +34,9 @@ from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl, MissionItem
 
 from .errors import MissionError
+from .log_recovery import LiveReadings, recover_readings
 from .plan import REL_ALT, MissionPlan, VehicleLeg
-from .preflight import VehicleSetup
+from .preflight import PAYLOAD, VehicleSetup
 from .watchdog import Alarm, ItemTarget, ProgressWatchdog
 
 M = mavlink
@@ -86,6 +87,7 @@ class MissionExecutor:
         self.reached: dict[int, int] = dict(self.resume_from)  # sysid -> waypoints completed in the leg
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
+        self._live_pm25: dict[int, LiveReadings] = {}  # readings kept from the live stream, by vehicle
         # (vehicle, site) whose readings are stored: by this run, or (sampled_sites) by the run a
         # resume continues. A resumed vehicle re-flies from its last recorded item, which may be a site
         # it had already sampled: its second reading would be a duplicate.
@@ -126,6 +128,7 @@ class MissionExecutor:
         if name == "PM25" and self.plan.kind == "dust_monitoring":
             if self._working(sysid):
                 self.recorder.sample(SampleRecord(sysid, now, "PM25", float(msg.value), *map(float, pos)))
+                self._live_pm25.setdefault(sysid, LiveReadings()).add(msg.time_boot_ms, now)
         elif name == "SITE":
             site = int(round(msg.value))
             if (sysid, site) in self._sampled:
@@ -349,7 +352,21 @@ class MissionExecutor:
         self._log_stage("missions uploaded, vehicles armed and in Mission mode")
         if self.on_flying:
             self.on_flying()
-        return await self._watch_legs(legs)
+        outcome = await self._watch_legs(legs)
+        if self.plan.kind == "dust_monitoring":
+            await self._recover_readings(legs)
+        return outcome
+
+    async def _recover_readings(self, legs: list[VehicleLeg]) -> None:
+        """What the link lost of the PM2.5 stream, from each payload's onboard log, all at once."""
+        async def one(s: int) -> None:
+            def record(t: float, value: float, ned: np.ndarray) -> None:
+                self.recorder.sample(SampleRecord(s, t, "PM25", float(value), *map(float, ned)))
+
+            await recover_readings(self.gcs, s, PAYLOAD, self._live_pm25.get(s, LiveReadings()), self._origins[s],
+                                   record)
+
+        await asyncio.gather(*(one(leg.sysid) for leg in legs if leg.sysid in self._origins))
 
     def _log_stage(self, stage: str) -> None:
         """How long the start has taken so far: on a lossy link, which step holds the first setpoint up."""

@@ -7,15 +7,20 @@ leaves every vehicle disarmed on the ground with its battery as it was; a patrol
 
 from __future__ import annotations
 
+import asyncio
 import random
 import socket
+import sqlite3
 import struct
 import time
 
 import pytest
 from pymavlink.dialects.v20 import common as M
 
+from autopilot_sim.payload import COMPID as PAYLOAD
 from bench.lossy_relay import TO_SERVICE, TO_VEHICLE, LossyRelay
+from gcs.ground_control import GroundControl
+from gcs.log_download import READING_RECORD, fetch_log, list_logs
 
 from .stack import run_stack, wait_until
 
@@ -170,4 +175,49 @@ def test_patrol_flies_to_done_over_a_lossy_link(lossy):
     for direction in (TO_SERVICE, TO_VEHICLE):  # the link really was lossy, both ways
         d = stats[direction]
         assert d["dropped"] > 0.25 * d["received"], stats
+    lossy.wait_idle(c, 120)
+
+
+def _logged_readings(port: int, sysid: int) -> list[float]:
+    """The PM2.5 values of the vehicle's last flight log, read over its own lossless API link."""
+    async def read() -> list[float]:
+        gcs = GroundControl()
+        try:
+            await gcs.connect(f"udpin://127.0.0.1:{port}")
+            await gcs.wait_for_vehicles(1, timeout_s=30.0)
+            logs = await list_logs(gcs, sysid, PAYLOAD)
+            data = await fetch_log(gcs, sysid, PAYLOAD, max(logs), logs[max(logs)])
+        finally:
+            await gcs.close()
+        return [READING_RECORD.unpack_from(data, k)[1] for k in range(0, len(data), READING_RECORD.size)]
+
+    return asyncio.run(read())
+
+
+@pytest.mark.sitl
+@pytest.mark.timeout(600)
+def test_a_dust_survey_keeps_its_readings_over_a_lossy_link(lossy):
+    """The survey's readings are the payload's: every reading the payload logged between the first and
+    the last one the service stored is stored too (the live stream alone keeps about 70 %)."""
+    c = lossy.client(lossy.commander)
+    lossy.wait_idle(c, 120)
+    r = c.post("/missions", json={"type": "dust_monitoring", "vehicles": 2, "area": lossy.polygon(-90, 0, 0, 60),
+                                  "altitude_m": 20, "speed_mps": 10, "spacing_m": 20, "phase": "before"})
+    assert r.status_code == 201, r.text
+    m = lossy.wait_mission(c, r.json()["id"], ("done", "failed"), 400)
+    assert m["status"] == "done", (m["message"], _fleet_summary(c))
+    db = sqlite3.connect(lossy.service.db_url.removeprefix("sqlite:///"))
+    try:
+        rows = db.execute("SELECT vehicle_id, value FROM samples WHERE mission_id = ? AND name = 'PM25'",
+                          (m["id"],)).fetchall()
+    finally:
+        db.close()
+    for sysid in m["vehicles"]:
+        stored = [value for v, value in rows if v == sysid]
+        logged = _logged_readings(lossy.sim.api_port(sysid - 1), sysid)
+        kept = set(stored)
+        at = [k for k, value in enumerate(logged) if value in kept]  # float32 values, exactly as sent
+        span = logged[at[0]:at[-1] + 1]
+        print(f"vehicle {sysid}: {len(stored)} readings stored, {len(span)} logged in the survey span")
+        assert len(stored) >= 0.95 * len(span) and len(span) > 20, (len(stored), len(span))
     lossy.wait_idle(c, 120)
