@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pymap3d
 
-from autopilot_sim.ports import api_port, free_port_plan
+from autopilot_sim.ports import api_port, free_local_port_plan, free_port_plan
 
 from .api_stack import (
     DEMO_WORLD,
@@ -50,9 +50,15 @@ class FaultStack:
         return httpx.Client(base_url=self.service.url + "/api/v1", timeout=30.0,
                             headers={"Authorization": f"Bearer {self.token}"})
 
+    local_ports: tuple[int, int] = (0, 0)  # the vehicles' own sockets: GCS link base, API link base
+
     def vehicle_port(self, sysid: int) -> int:
-        """The vehicle's offboard/API MAVLink port (the one MAVSDK users connect to)."""
+        """Where the vehicle's offboard/API link sends (the port MAVSDK users listen on)."""
         return api_port(sysid - 1, self.sim.api_port_base)
+
+    def vehicle_sockets(self, sysid: int) -> list[int]:
+        """The UDP ports the vehicle itself listens on: its GCS link and its API link."""
+        return [base + sysid - 1 for base in self.local_ports]
 
     def restart_service(self, ready_timeout_s: float = 90.0) -> None:
         self.service.start()
@@ -75,7 +81,9 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
         base, _ = free_port_plan(vehicles)
         service_gcs = free_udp_port()
         sim_target = cleanup.enter_context(link(service_gcs)) if link is not None else service_gcs
-        sim = EmulatorProcess(vehicles, speedup, sim_target, base, workdir / "sim.log", DEMO_WORLD)
+        local = free_local_port_plan(vehicles)
+        sim = EmulatorProcess(vehicles, speedup, sim_target, base, workdir / "sim.log", DEMO_WORLD,
+                              extra_args=["--local-port-base", f"{local[0]},{local[1]}"])
         sim.start()
         cleanup.callback(sim.stop)
         service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log",
@@ -83,7 +91,7 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
         service.start()
         cleanup.callback(service.stop)
         service.wait_ready(vehicles, ready_timeout_s, {"emulator": sim})
-        yield FaultStack(workdir, vehicles, speedup, sim, service, token)
+        yield FaultStack(workdir, vehicles, speedup, sim, service, token, local_ports=local)
 
 
 # -- the missions --------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from autopilot_sim.ports import api_port, free_port_plan
 
 from .api_stack import EmulatorProcess, free_udp_port
 from .fault_runs import DEMO_WORLD, FaultStack, MissionRun, fault_stack, fly, wait_idle, watch_mission
-from .mavlink_fuzz import FuzzTargets, corrupted_fields, send_fuzz
+from .mavlink_fuzz import FuzzTargets, corrupted_fields, read_params, send_fuzz
 
 WATER_EXAMPLE = DEMO_WORLD.parent.parent.parent / "examples" / "water_normal.json"
 
@@ -99,7 +99,8 @@ def mavlink_fuzz(workdir: Path, vehicles: int, speedup: float, datagrams: int, s
     landed; then: are both processes alive, did a vehicle appear or change, does a mission still fly."""
     with fault_stack(workdir / "mavlink_fuzz", vehicles, speedup) as stack:
         before = _fleet_by_sysid(stack)
-        targets = FuzzTargets(stack.service.gcs_port, {s: stack.vehicle_port(s) for s in before})
+        params_before = {s: read_params(stack.vehicle_port(s), s) for s in before}
+        targets = FuzzTargets(stack.service.gcs_port, {s: stack.vehicle_sockets(s) for s in before})
         t0 = time.monotonic()
         sent = send_fuzz(targets, datagrams, seed)
         fuzz_s = time.monotonic() - t0
@@ -108,6 +109,10 @@ def mavlink_fuzz(workdir: Path, vehicles: int, speedup: float, datagrams: int, s
         after = _fleet_by_sysid(stack) if alive["service"] else {}
         phantoms = sorted(set(after) - set(before))
         corrupted = corrupted_fields(before, after)
+        params_after = {s: read_params(stack.vehicle_port(s), s) for s in before} if alive["emulator"] else {}
+        corrupted += [f"vehicle {s}: parameter {n} {v} -> {params_after.get(s, {}).get(n)}"
+                      for s, vals in params_before.items() for n, v in vals.items()
+                      if params_after.get(s, {}).get(n) != v]
         with stack.client() as c:
             metrics = c.get("/metrics").text if alive["service"] else ""
         dropped = [line for line in metrics.splitlines() if line.startswith("uavc_mavlink_dropped")]
@@ -115,7 +120,8 @@ def mavlink_fuzz(workdir: Path, vehicles: int, speedup: float, datagrams: int, s
         tracebacks = stack.sim.log().count("Traceback") + stack.service.log_path.read_text().count("Traceback")
         crashes = stack.emulator_crashes()
     return {"datagrams": sent["datagrams"], "seed": seed, "send_s": round(fuzz_s, 1), "sent": sent["sent"],
-            "datagrams_back_to_fuzzer": sent["datagrams_back_to_fuzzer"], "processes_alive": alive,
+            "datagrams_back_to_fuzzer": sent["datagrams_back_to_fuzzer"], "messages_back": sent["messages_back"],
+            "telemetry_messages_back": sent["telemetry_messages_back"], "processes_alive": alive,
             "real_vehicles": len(before), "phantom_vehicles": len(phantoms), "phantom_ids": phantoms[:20],
             "state_fields_corrupted": len(corrupted), "corrupted": corrupted[:20], "dropped_counters": dropped,
             "tracebacks_in_logs": tracebacks, "mission_after": run.to_json(), "emulator_crashes": crashes}

@@ -23,6 +23,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as M  # noqa: E402
 
 BAD_FLOATS = (math.nan, math.inf, -math.inf, 1e9, -1e9, 1e30, 3.4e38)
+NON_FINITE = (math.nan, math.inf, -math.inf)
+# Values no command field may take. NaN is left out where MAVLink gives it a meaning ("keep the
+# current value": DO_REPOSITION's position, NAV_LAND's), which a vehicle rightly obeys.
+INVALID_POSITION = (math.inf, -math.inf, 1e9, -1e9, 3.4e38)  # degrees / metres
+INVALID_INTERVAL_US = (math.nan, math.inf, -math.inf, -1e9, -7.0)  # only -1 (off) and 0 (default) are < 1
+# Replies a vehicle owes the sender of a command (one per command): not amplification.
+ANSWERS = frozenset({"COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT"})
 # Parameters a forged PARAM_SET tries to poison; read back afterwards.
 POISONED_PARAMS = ("MPC_XY_VEL_MAX", "RTL_RETURN_ALT", "MIS_TAKEOFF_ALT", "GF_MAX_HOR_DIST")
 TO_GCS = ("random_bytes", "flipped_bytes", "truncated", "bad_crc", "oversized", "phantom_heartbeat",
@@ -34,7 +41,7 @@ TO_VEHICLE = ("random_bytes", "flipped_bytes", "bad_crc", "command_bad_values", 
 @dataclass(frozen=True)
 class FuzzTargets:
     gcs_port: int  # the service listens for its vehicles here
-    vehicle_ports: dict[int, int]  # sysid -> a MAVLink UDP port of that vehicle
+    vehicle_ports: dict[int, list[int]]  # sysid -> the UDP ports that vehicle listens on
 
 
 class _Forger:
@@ -102,13 +109,16 @@ def datagrams(rng: random.Random, sysids: list[int]) -> Iterator[tuple[str, str,
                                                               rng.randint(-2**31, 2**31 - 1), 0, 0, 0, b"FUZZ", 0, 1,
                                                               0, 0), rng.randint(1, 250))
         elif kind == "command_bad_values":
-            cmd = rng.choice((M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_NAV_TAKEOFF,
-                              M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_NAV_LAND))
+            cmd = rng.choice((M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_CHANGE_SPEED,
+                              M.MAV_CMD_SET_MESSAGE_INTERVAL))
             params = [0.0] * 7
-            params[rng.randrange(7)] = _bad(rng)
-            if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-                params[0] = rng.choice((0, 30, 32, 33, 245))
-                params[1] = _bad(rng)
+            if cmd in (M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_REPOSITION):  # param 5-7: latitude, longitude, altitude
+                params[0] = -1.0 if cmd == M.MAV_CMD_DO_REPOSITION else 0.0
+                params[4 + rng.randrange(3)] = rng.choice(INVALID_POSITION)
+            elif cmd == M.MAV_CMD_DO_CHANGE_SPEED:
+                params[:3] = [1.0, rng.choice((math.nan, math.inf, 1e30, -1e9)), -1.0]
+            else:
+                params[:2] = [rng.choice((0, 30, 32, 33, 245)), rng.choice(INVALID_INTERVAL_US)]
             data = forge.frame(M.MAVLink_command_long_message(real, 1, cmd, 0, *params), 255, 190)
         elif kind == "setpoint_bad_values":
             v = [_bad(rng) if rng.random() < 0.5 else 0.0 for _ in range(9)]
@@ -117,10 +127,12 @@ def datagrams(rng: random.Random, sysids: list[int]) -> Iterator[tuple[str, str,
                                                                                *v, _bad(rng), 0.0), 255, 190)
         elif kind == "param_bad_value":
             name = rng.choice(POISONED_PARAMS).encode()
-            data = forge.frame(M.MAVLink_param_set_message(real, 1, name, _bad(rng), M.MAV_PARAM_TYPE_REAL32), 255, 190)
+            data = forge.frame(M.MAVLink_param_set_message(real, 1, name, rng.choice(NON_FINITE),
+                                                           M.MAV_PARAM_TYPE_REAL32), 255, 190)
         elif kind == "interval_bad_value":
             data = forge.frame(M.MAVLink_command_long_message(real, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                              rng.choice((0, 30, 32, 33)), _bad(rng), 0, 0, 0, 0, 0),
+                                                              rng.choice((0, 30, 32, 33)),
+                                                              rng.choice(INVALID_INTERVAL_US), 0, 0, 0, 0, 0),
                                255, 190)
         else:  # foreign_target: a valid request addressed to a system that is not this vehicle
             data = forge.frame(M.MAVLink_param_request_list_message(rng.randint(100, 250), 1), 255, 190)
@@ -138,37 +150,48 @@ def send_fuzz(targets: FuzzTargets, count: int, seed: int, burst: int = 200, pau
     sock.bind(("127.0.0.1", 0))
     sock.setblocking(False)
     echoed = 0
+    parser = M.MAVLink(None)
+    parser.robust_parsing = True
+    back: Counter = Counter()
     try:
         gen = datagrams(rng, sysids)
         for k in range(count):
             dest, kind, data, sysid = next(gen)
-            port = targets.gcs_port if dest == "gcs" else targets.vehicle_ports[sysid]
+            port = targets.gcs_port if dest == "gcs" else rng.choice(targets.vehicle_ports[sysid])
             try:
                 sock.sendto(data, ("127.0.0.1", port))
                 sent[f"{dest}.{kind}"] += 1
             except OSError:  # a full send buffer: the datagram is lost, as on the air
                 sent["send_failed"] += 1
             if (k + 1) % burst == 0:
-                echoed += _drain(sock)
+                echoed += _drain(sock, parser, back)
                 time.sleep(pause_s)
                 if on_progress is not None:
                     on_progress(burst)
         time.sleep(0.5)
-        echoed += _drain(sock)
+        echoed += _drain(sock, parser, back)
     finally:
         sock.close()
+    telemetry = sum(n for kind, n in back.items() if kind not in ANSWERS and kind != "unparsed")
     return {"datagrams": count, "seed": seed, "sent": dict(sorted(sent.items())),
-            "datagrams_back_to_fuzzer": echoed}
+            "datagrams_back_to_fuzzer": echoed, "messages_back": dict(sorted(back.items())),
+            "telemetry_messages_back": telemetry}
 
 
-def _drain(sock: socket.socket) -> int:
+def _drain(sock: socket.socket, parser: M.MAVLink, kinds: Counter) -> int:
     n = 0
     while True:
         try:
-            sock.recv(65535)
-            n += 1
+            data = sock.recv(65535)
         except (BlockingIOError, OSError):
             return n
+        n += 1
+        try:
+            for msg in parser.parse_buffer(data) or []:
+                kind = msg.get_type()
+                kinds["unparsed" if kind.startswith("UNKNOWN") or kind == "BAD_DATA" else kind] += 1
+        except M.MAVError:
+            kinds["unparsed"] += 1
 
 
 def corrupted_fields(before: dict[int, dict], after: dict[int, dict]) -> list[str]:
@@ -195,3 +218,30 @@ def corrupted_fields(before: dict[int, dict], after: dict[int, dict]) -> list[st
                 or abs(lat - b["lat_deg"]) > 1e-3 or abs(lon - b["lon_deg"]) > 1e-3:
             bad.append(f"vehicle {sysid}: position {b['lat_deg']},{b['lon_deg']} -> {lat},{lon}")
     return bad
+
+
+def read_params(port: int, sysid: int, names: tuple[str, ...] = POISONED_PARAMS, timeout_s: float = 10.0) -> dict:
+    """The vehicle's values of `names`, asked on the link that sends to UDP `port` (its API link)."""
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=246, source_component=190,
+                                      dialect="common")
+    values: dict[str, float | None] = {}
+    try:
+        deadline = time.monotonic() + timeout_s
+        if conn.recv_match(type="HEARTBEAT", blocking=True, timeout=timeout_s) is None:
+            return {n: None for n in names}
+        for name in names:
+            values[name] = None
+            for _attempt in range(5):
+                conn.mav.param_request_read_send(sysid, 1, name.encode(), -1)
+                m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0,
+                                    condition=f"PARAM_VALUE.param_id == '{name}'")
+                if m is not None:
+                    values[name] = float(m.param_value)
+                    break
+                if time.monotonic() > deadline:
+                    break
+    finally:
+        conn.close()
+    return values
