@@ -1,6 +1,10 @@
 # uav-cluster: one image for both halves of the stack (`uavcluster sim` and `uavcluster serve`).
 # Build from the repository root:  docker build -f docker/Dockerfile -t uav-cluster .
-FROM python:3.11-slim
+# The base image is a build argument, so an image can be built where no registry is reachable: any
+# image with CPython 3.11 and pip works (e.g. one made from Debian packages with debootstrap and
+# `docker import`):  docker build --build-arg BASE_IMAGE=local/debian-python:bookworm ...
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
