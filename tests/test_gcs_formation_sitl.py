@@ -265,23 +265,14 @@ def test_a_dropped_link_triggers_that_vehicles_failsafe_while_the_rest_keep_form
 def test_a_lossy_link_still_uploads_a_mission_and_keeps_formation(tmp_path):
     from pymavlink.dialects.v20 import common as m
 
+    from bench.lossy_relay import TO_SERVICE, TO_VEHICLE, LossyRelay
     from gcs.ground_control import MissionItem
-    from tests.sitl import LossyRelay, free_port_plan
+    from tests.sitl import free_port_plan
 
     _, gcs_port = free_port_plan(1)
 
-    async def scenario(relay_port_holder):
-        relay = LossyRelay(gcs_port, drop=0.15, seed=3)
-        await relay.start()
-        relay_port_holder.append(relay.port)
-        return relay
-
     async def fly(sim, relay):
-        gcs = GroundControl()
-        # On a link losing 15 % each way one exchange fails 28 % of the time: allow more tries,
-        # as an operator on such a link would.
-        gcs.command_retries = 8
-        gcs.mission_retries = 10
+        gcs = GroundControl()  # its default resends ride over 15 % loss each way
         try:
             ids = await airborne_fleet(gcs, gcs_port, 5)
             home = gcs.vehicle(2)
@@ -301,19 +292,15 @@ def test_a_lossy_link_still_uploads_a_mission_and_keeps_formation(tmp_path):
             health = gcs.link_health()
             assert all(0.05 < h["loss_fraction"] < 0.3 for h in health)  # the loss is seen per vehicle
             await flight.disengage()
-            return relay.dropped
+            return sum(relay.stats.directions[d].dropped for d in (TO_SERVICE, TO_VEHICLE))
         finally:
             await gcs.close()
 
     async def main():
-        holder: list[int] = []
-        relay = await scenario(holder)
-        try:
-            with run_sim(tmp_path, vehicles=5, speedup=SPEEDUP, gcs_port=holder[0]) as sim:
-                dropped = await asyncio.wait_for(fly(sim, relay), 240)
-                log = sim.log()
-        finally:
-            relay.close()
+        relay = LossyRelay(("127.0.0.1", gcs_port), loss=0.15, jitter_s=(0.0, 0.0), seed=3)
+        with relay, run_sim(tmp_path, vehicles=5, speedup=SPEEDUP, gcs_port=relay.port) as sim:
+            dropped = await asyncio.wait_for(fly(sim, relay), 240)
+            log = sim.log()
         return dropped, log
 
     dropped, log = asyncio.run(main())
