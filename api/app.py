@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import re
 import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, Literal
@@ -18,6 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mission.plan import qgc_plan
 from mission.spec import KINDS, MissionSpec
@@ -146,6 +148,17 @@ async def _wait_authorised(ws: WebSocket, svc: Service, header: str | None, peri
         await asyncio.sleep(min(left, WS_AUTH_CHECK_S))
 
 
+def _allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """The methods the OpenAPI document declares for the path (every operation of every template
+    that matches it)."""
+    if not hasattr(app.state, "path_methods"):
+        app.state.path_methods = [
+            (re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(template)) + "$"),
+             {m.upper() for m in ops})
+            for template, ops in app.openapi()["paths"].items()]
+    return sorted({m for pattern, methods in app.state.path_methods if pattern.match(path) for m in methods})
+
+
 def create_app(settings: ServiceSettings, service: Service | None = None,
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """The app; a request body above max_body_bytes gets a 413 before it is parsed."""
@@ -171,6 +184,15 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
     async def _auth_error(_request: Request, exc: AuthError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
         return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # the router names only the first matching route's methods
+            headers["Allow"] = ", ".join(_allowed_methods(app, request.url.path))
+            return JSONResponse({"detail": f"{request.method} is not allowed here; allowed: {headers['Allow']}"},
+                                status_code=405, headers=headers)
+        return JSONResponse({"detail": str(exc.detail)}, status_code=exc.status_code, headers=headers)
 
     @app.exception_handler(WorkerLost)
     async def _worker_lost(_request: Request, exc: WorkerLost):

@@ -118,3 +118,31 @@ def test_fuzzed_requests_get_documented_answers_and_no_server_errors(fuzz_target
     report = "\n\n".join(f"{op} [{mode}] {title}:\n{text[:1500]}" for (op, mode, title), text in failures.items())
     assert not failures, f"{len(failures)} kinds of failure in {sent} cases:\n{report}"
     assert sent >= 10 * EXAMPLES_PER_OPERATION, f"only {sent} cases ran"
+
+
+def test_an_undeclared_method_gets_405_with_every_declared_method_in_allow(tmp_path) -> None:
+    """The router alone names only the first matching route's methods (PUT /api/v1/missions said
+    `Allow: POST` though GET is served too)."""
+    import asyncio
+    import re
+
+    import httpx
+
+    app = create_app(ServiceSettings(db_url=f"sqlite:///{tmp_path / 'allow.db'}"))
+    paths = app.openapi()["paths"]
+
+    async def probe() -> dict[str, tuple[int, set[str], set[str]]]:
+        out = {}
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:
+            for template, operations in paths.items():
+                declared = {m.upper() for m in operations}
+                method = next(m for m in ("PUT", "DELETE", "PATCH", "POST") if m not in declared)
+                r = await client.request(method, re.sub(r"\{[^/]+?\}", "1", template))
+                allow = {m.strip() for m in r.headers.get("allow", "").split(",") if m.strip()}
+                out[f"{method} {template}"] = (r.status_code, allow, declared)
+        return out
+
+    answers = asyncio.run(probe())
+    assert len(answers) == len(paths) >= 15
+    wrong = {k: v for k, v in answers.items() if v[0] != 405 or v[1] != v[2]}
+    assert not wrong, wrong
