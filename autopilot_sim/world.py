@@ -40,6 +40,9 @@ from .errors import SimError
 
 WATER_INDICATORS = ("pH", "COD", "TP", "NH3N", "DO")
 WATER_PERIODS = ("flood", "normal", "dry")
+# Every vehicle reports every intruder as ADSB_VEHICLE on both links at 2 Hz: the simulated traffic is
+# bounded here, as a real receiver reports a bounded number of tracks.
+MAX_INTRUDERS = 100
 PM25_PHASES = ("before", "after")
 
 
@@ -161,6 +164,8 @@ class World:
                  for o in data.get("obstacles", [])],
                 dtype=float,
             ).reshape(-1, 4)
+            if len(data.get("intruders", [])) > MAX_INTRUDERS:
+                raise SimError(f"at most {MAX_INTRUDERS} intruders in a world (ADS-B traffic grows with each)")
             intruders = [
                 Intruder(
                     id=int(i.get("id", k + 1)),

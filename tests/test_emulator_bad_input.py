@@ -23,7 +23,7 @@ from autopilot_sim import input_checks as checks  # noqa: E402
 from autopilot_sim.cli import add_arguments, build_server  # noqa: E402
 from autopilot_sim.mavlink_server import Endpoint, SimServer  # noqa: E402
 from autopilot_sim.ports import free_port_plan  # noqa: E402
-from autopilot_sim.world import World  # noqa: E402
+from autopilot_sim.world import MAX_INTRUDERS, World  # noqa: E402
 from tests.sitl import Gcs, run_sim  # noqa: E402
 
 OFFBOARD = 6
@@ -405,3 +405,10 @@ def test_loopback_bind_refuses_a_remote_it_cannot_reach():
         assert server.links[0].endpoints[0].sock.getsockname()[0] == "0.0.0.0"
     finally:
         server.close()
+
+
+def test_simulated_adsb_traffic_is_bounded():
+    one = {"waypoints": [[0, 0, 20], [50, 0, 20]]}
+    assert len(World.from_dict({"intruders": [one] * MAX_INTRUDERS}).intruders) == MAX_INTRUDERS
+    with pytest.raises(SimError, match="intruders"):
+        World.from_dict({"intruders": [one] * (MAX_INTRUDERS + 1)})
