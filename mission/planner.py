@@ -21,6 +21,7 @@ from .errors import MissionValidationError
 from .plan import MissionPlan, VehicleLeg, assign_layers
 from .spec import DustSpec, MissionBase, PatrolSpec, WaterSpec
 
+MAX_SITE_ID = 2**31 - 1  # site ids are stored in an INTEGER column (PostgreSQL's is 32-bit)
 STRIP_GAP_M = 10.0  # neighbouring survey strips end their lines this far apart (no shared turn points)
 
 
@@ -327,8 +328,11 @@ def _site_ids(props: list[dict]) -> list[int]:
     ids = []
     for k, p in enumerate(props):
         raw = p.get("id", k + 1)
-        if isinstance(raw, bool) or not isinstance(raw, int | float) or raw != int(raw):
+        # finite first (JSON parsers accept Infinity and NaN), then within an INTEGER column
+        if isinstance(raw, bool) or not isinstance(raw, int | float) or not math.isfinite(raw) or raw != int(raw):
             raise MissionValidationError(f"site {k + 1}: property 'id' must be an integer, got {raw!r}")
+        if not 0 <= raw <= MAX_SITE_ID:
+            raise MissionValidationError(f"site {k + 1}: property 'id' {int(raw)} is outside 0-{MAX_SITE_ID}")
         ids.append(int(raw))
     if len(set(ids)) != len(ids):
         raise MissionValidationError("sites: two sites share an id")

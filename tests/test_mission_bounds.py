@@ -91,3 +91,12 @@ def test_transits_around_notches_stay_inside_and_bend_only_at_reflex_corners():
     path = [np.array([50.0, 250.0]), *legs, np.array([250.0, 250.0])]
     inside = u_shape.buffer(1e-6)
     assert all(inside.covers(LineString([a, b])) for a, b in zip(path[:-1], path[1:], strict=True))
+
+
+@pytest.mark.parametrize("raw", [2**31, -1, 2**70, float("inf"), float("nan"), 1.5, "7", True])
+def test_site_ids_must_be_integers_a_database_column_holds(raw):
+    from mission.planner import _site_ids
+
+    with pytest.raises(MissionValidationError, match="site 1: property 'id'"):
+        _site_ids([{"id": raw}])
+    assert _site_ids([{"id": 2**31 - 1}, {"id": 0}, {}]) == [2**31 - 1, 0, 3]
