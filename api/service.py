@@ -61,6 +61,7 @@ FLUSH_PERIOD_S = 0.5
 TOKEN_CACHE_S = 0.5
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
 PARAM_LIST_POLL_S = 2.0  # how often newly heard vehicles are looked for, to fetch their parameter lists
+PARAM_LISTS_AT_ONCE = 8  # a large fleet's lists are fetched a few at a time, not all in one burst
 RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
 
 
@@ -475,11 +476,11 @@ class Service:
         fetching: dict[tuple[int, int], asyncio.Task] = {}
         while True:
             now = self.gcs.now()
+            fetching = {key: task for key, task in fetching.items() if not task.done()}
             for v in self.gcs.vehicles():
                 for component in (AUTOPILOT, PAYLOAD):
                     key = (v.sysid, component)
-                    task = fetching.get(key)
-                    if (self.gcs.params.listed(*key) or (task is not None and not task.done())
+                    if (len(fetching) >= PARAM_LISTS_AT_ONCE or key in fetching or self.gcs.params.listed(*key)
                             or (component == PAYLOAD and not v.has_component(PAYLOAD, now))):
                         continue
                     fetching[key] = asyncio.create_task(self.gcs.params.fetch_list(*key))

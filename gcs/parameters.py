@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .errors import ParamError
+from .errors import GcsError, ParamError
 from .px4 import INT_TYPES, decode_param, encode_param
 
 if TYPE_CHECKING:
@@ -116,7 +116,7 @@ class Parameters:
         try:
             await self.names(sysid, component)
             return True
-        except ParamError as exc:
+        except GcsError as exc:  # not answering, or not (yet) reachable
             log.info("%s; fetched again later", exc)
             return False
 
