@@ -16,10 +16,13 @@ loopback ports), injects one kind of fault and measures what the officer would s
                   against the clean run, first setpoint, minimum separation (sampled from /vehicles).
   signing         an emulated vehicle with a MAVLink 2 signing key: unsigned, forged and replayed
                   ARM commands obeyed (bench/signing_probe.py), a signed ARM as the control.
+  api_fuzz        schemathesis against the API (bench/api_fuzz.py, in-process, no vehicles, seeded):
+                  cases, server errors and schema violations.
 
 Goals (issue 12): 0 phantom vehicles and 0 corrupted fields; 0 unsigned commands accepted with signing
 on; lossy-link missions done with >= 95 % of a clean run's samples and the first setpoint <= 5 s; 0
-missions lost and 0 duplicated samples; every landing within 3 m of home.
+missions lost and 0 duplicated samples; every landing within 3 m of home; 0 server errors and 0
+schema violations from schemathesis.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from pathlib import Path
 
 from . import fault_sections
 
-SECTIONS = ("lossy", "service_kill", "mavlink_fuzz", "signing", "cpu_starvation")
+SECTIONS = ("lossy", "service_kill", "mavlink_fuzz", "signing", "cpu_starvation", "api_fuzz")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,6 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter-ms", type=float, default=100.0, help="lossy: uniform delay 0..this per datagram")
     p.add_argument("--lossy-speedup", type=float, default=2.0,
                    help="lossy: emulator speedup (the link's delays are wall-clock, so they weigh more when faster)")
+    p.add_argument("--fuzz-examples", type=int, default=40,
+                   help="api_fuzz: generated cases per API operation and generation mode (positive, negative)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--workdir", help="keep the stacks' logs and databases here (default: a temporary directory)")
     p.add_argument("--json", action="store_true")
@@ -71,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
                                            args.seed)
             elif name == "signing":
                 out = fault_sections.signing(workdir, args.seed)
+            elif name == "api_fuzz":
+                from .api_fuzz import api_fuzz
+
+                out = api_fuzz(workdir / "api_fuzz", args.fuzz_examples, args.seed)
             elif name == "mavlink_fuzz":
                 out = fault_sections.mavlink_fuzz(workdir, args.vehicles, args.speedup, args.datagrams, args.seed)
             else:
