@@ -71,7 +71,7 @@ class FaultStack:
 @contextlib.contextmanager
 def fault_stack(workdir: Path, vehicles: int, speedup: float,
                 link: Callable[[int], contextlib.AbstractContextManager[int]] | None = None,
-                ready_timeout_s: float = 120.0) -> Iterator[FaultStack]:
+                ready_timeout_s: float = 120.0, battery_mah: float = 10000.0) -> Iterator[FaultStack]:
     """`link(service_gcs_port)` (optional) is a context manager yielding the port the emulator should
     send to instead of the service's (a lossy relay)."""
     workdir.mkdir(parents=True, exist_ok=True)
@@ -83,7 +83,8 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
         sim_target = cleanup.enter_context(link(service_gcs)) if link is not None else service_gcs
         local = free_local_port_plan(vehicles)
         sim = EmulatorProcess(vehicles, speedup, sim_target, base, workdir / "sim.log", DEMO_WORLD,
-                              extra_args=["--local-port-base", f"{local[0]},{local[1]}"])
+                              extra_args=["--local-port-base", f"{local[0]},{local[1]}",
+                                          "--battery-mah", f"{battery_mah:g}"])
         sim.start()
         cleanup.callback(sim.stop)
         service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log",

@@ -45,7 +45,9 @@ def service_kill(workdir: Path, vehicles: int, speedup: float, kills: int, seed:
     resumed. Lost: (site, indicator) pairs of the plan never stored; duplicated: rows beyond one per pair."""
     rng = random.Random(seed)
     runs = []
-    with fault_stack(workdir / "service_kill", vehicles, speedup) as stack:
+    # Five surveys of the whole river back to back: batteries three times the default, so the fifth
+    # is not refused for a low battery.
+    with fault_stack(workdir / "service_kill", vehicles, speedup, battery_mah=30000.0) as stack:
         for k in range(kills):
             body = _water_all_sites(stack)
             expected = {(int(f["properties"]["id"]), name) for f in body["sites"]["features"]

@@ -187,6 +187,12 @@ class MissionExecutor:
         refuses its mission (or whose link gives up) fails the start with all of them on the ground."""
         async def upload(leg: VehicleLeg) -> None:
             first = self.resume_from.get(leg.sysid, 0)
+            if self.resume_from and self.gcs.vehicle(leg.sysid).in_air:
+                # A vehicle flies its uploaded mission on while the service is down: stop it before
+                # planning the rest from where it is, or it is metres further on (tens at a simulator's
+                # speed-up) by the time the new mission starts, outside the watchdog's first corridor.
+                await self.gcs.hold(leg.sysid)
+                await self._until_slow(leg.sysid)
             here = self._position(leg.sysid)
             items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
             await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
@@ -201,6 +207,15 @@ class MissionExecutor:
 
         await self._each(legs, upload, "could not start the mission")
         await self._each(legs, start, "could not start the mission")
+
+    async def _until_slow(self, sysid: int, speed_mps: float = 0.5, timeout_s: float = 10.0) -> None:
+        """Until the vehicle has nearly stopped (HOLD brakes it), at most timeout_s of vehicle time."""
+        deadline = self.gcs.now() + timeout_s / self.time_scale
+        while self.gcs.now() < deadline:
+            vel = self.gcs.vehicle(sysid).vel_ned_mps
+            if np.all(np.isfinite(vel)) and float(np.linalg.norm(vel)) < speed_mps:
+                return
+            await asyncio.sleep(0.05)
 
     async def _each(self, legs: list[VehicleLeg], step, failure: str) -> None:
         """step(leg) on every leg at once; MissionError naming every vehicle that failed."""
