@@ -62,6 +62,7 @@ TOKEN_CACHE_S = 0.5
 FLEET_ACTIONS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "formation")
 PARAM_LIST_POLL_S = 2.0  # how often newly heard vehicles are looked for, to fetch their parameter lists
 PARAM_LISTS_AT_ONCE = 8  # a large fleet's lists are fetched a few at a time, not all in one burst
+RESTORE_SETTLE_S = 0.5  # longer than a datagram stays on a radio link
 RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
 
 
@@ -288,11 +289,13 @@ class Service:
     def _launch(self, mission_id: int, plan: MissionPlan, spec, resume_from: dict | None,
                 submitted_at: float) -> None:
         owner_fences = {}
+        stopped: list[asyncio.Task] = []
         for sysid in plan.sysids:  # a vehicle taken by this mission: its last mission's restore stops here
             pending = self._restores.pop(sysid, None)
             last = self._restoring.pop(sysid, None)
             if pending is not None:
                 pending.cancel()
+                stopped.append(pending)
                 # The vehicle may still carry the last mission's fence: its owner's fence is the one
                 # the last mission kept, to be put back when this mission is over.
                 if last is not None and sysid in last.setup.owner_fences:
@@ -318,12 +321,17 @@ class Service:
         executor.setup.owner_fences.update(owner_fences)
         run = RunningMission(mission_id, plan.sysids, recorder, executor)
         self.running[mission_id] = run
-        run.task = asyncio.create_task(self._run(run, plan))
+        run.task = asyncio.create_task(self._run(run, plan, stopped))
 
-    async def _run(self, run: RunningMission, plan: MissionPlan) -> None:
+    async def _run(self, run: RunningMission, plan: MissionPlan, stopped_restores: list[asyncio.Task]) -> None:
         mid = run.mission_id
         try:
             self._set_status(mid, "planning")
+            if stopped_restores:
+                # A stopped restore may have had parameter writes on their way: let them land before
+                # this mission writes the same names, or a late one could undo this mission's value.
+                await asyncio.wait(stopped_restores)
+                await asyncio.sleep(RESTORE_SETTLE_S)
             outcome = await run.executor.run()
             self.flush()
             if not outcome.completed:

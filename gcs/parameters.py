@@ -29,6 +29,7 @@ M = mavlink
 log = logging.getLogger("gcs.params")
 AUTOPILOT = M.MAV_COMP_ID_AUTOPILOT1
 LIST_QUIET_S = 0.5  # the list stream is over once it is silent this long
+MISMATCHED_ECHOES = 3  # echoes of another value after as many writes: the vehicle's own answer (e.g. clamped)
 
 
 def _name(raw) -> str:
@@ -182,6 +183,7 @@ class Parameters:
             if self.store is not None:
                 self.store.saved(sysid, component, name, *journal[name])
         wire = encode_param(value, param_type)
+        other_values: list[float | int] = []
         for _ in range(retries + 1):
             fut = self.gcs.expect(sysid, "PARAM_VALUE", lambda p: _name(p.param_id) == name, component=component)
             self.gcs.send(sysid, M.MAVLink_param_set_message(sysid, component, name.encode(), wire, param_type))
@@ -192,8 +194,15 @@ class Parameters:
             got = decode_param(echo.param_value, echo.param_type)
             if param_type == M.MAV_PARAM_TYPE_REAL32 and not math.isclose(got, float(value), rel_tol=1e-6,
                                                                           abs_tol=1e-9):
-                raise ParamError(f"vehicle {sysid}: {name} set to {value} but reads back {got}")
+                # One other value can be a late echo of an earlier write (a resend, or the last
+                # mission's restore) still on its way; the vehicle's answer to ours comes again.
+                other_values.append(got)
+                if len(other_values) >= MISMATCHED_ECHOES:
+                    raise ParamError(f"vehicle {sysid}: {name} set to {value} but reads back {got}")
+                continue
             return got
+        if other_values:
+            raise ParamError(f"vehicle {sysid}: {name} set to {value} but reads back {other_values[-1]}")
         raise ParamError(f"vehicle {sysid}: no echo setting {name}")
 
     def journaled(self, sysid: int, component: int = AUTOPILOT) -> dict[str, float | int]:
