@@ -84,7 +84,7 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
         local = free_local_port_plan(vehicles)
         sim = EmulatorProcess(vehicles, speedup, sim_target, base, workdir / "sim.log", DEMO_WORLD,
                               extra_args=["--local-port-base", f"{local[0]},{local[1]}",
-                                          "--battery-mah", f"{battery_mah:g}"])
+                                          "--param", f"BAT1_CAPACITY={battery_mah:g}"])
         sim.start()
         cleanup.callback(sim.stop)
         service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log",
