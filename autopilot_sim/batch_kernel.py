@@ -222,7 +222,7 @@ def advance_plant(outer_at, dt_s,
                 v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
                 room = max(speed_xy - np.sqrt(v0 * v0 + v1 * v1), 0.0) / acc_ff_ease
                 norm = np.sqrt(a0 * a0 + a1 * a1)
-                if a0 * v0 + a1 * v1 > 0.0 and norm > room:
+                if norm > room:
                     scale = room / max(norm, 1e-12)
                     a0, a1 = a0 * scale, a1 * scale
                 acc_sp[i, 0], acc_sp[i, 1] = a0, a1

@@ -137,11 +137,13 @@ def _speed_limits(sp: Setpoints, g: Gains) -> tuple[np.ndarray, np.ndarray, np.n
 
 def _limit_acc_feedforward(acc: np.ndarray, vel: np.ndarray, speed_xy: np.ndarray, speed_up: np.ndarray,
                            speed_dn: np.ndarray) -> np.ndarray:
-    """The acceleration setpoint cannot push past the velocity limits. While it speeds the vehicle
-    up (its horizontal part has a component along the velocity), that part is scaled to at most
-    (limit - speed) / ACC_FF_EASE_S, so to zero at the limit; the vertical part likewise towards
-    MPC_Z_VEL_MAX_UP/DN. Scaling, not projecting, keeps the velocity's direction out of it: a
-    projection's gain grows as 1/speed and shook the vehicle sideways. PX4 adds the setpoint
+    """The acceleration setpoint cannot push past the velocity limits: its horizontal part is scaled
+    to at most (limit - speed) / ACC_FF_EASE_S, so to zero at the limit, and its vertical part is
+    kept within what MPC_Z_VEL_MAX_UP/DN leave, the same way. Continuous in the velocity, with
+    the velocity's direction left out: a projection on it has a gain growing as 1/speed (it shook
+    the vehicle sideways), and a test of the direction flips on round-off at hover (the numpy and
+    compiled plants then flew apart). Near the limit a braking feed-forward is cut too; the
+    velocity loop still brakes. PX4 adds the setpoint
     unbounded (PositionControl::_velocityControl: only the tilt limits it), which let a 1e30 m/s^2
     setpoint fly at the tilt limit's terminal speed, far past MPC_XY_VEL_MAX: stricter than PX4
     on purpose. A setpoint within ACC_FF_MAX_MPS2 well below the limits is unchanged."""
@@ -150,8 +152,7 @@ def _limit_acc_feedforward(acc: np.ndarray, vel: np.ndarray, speed_xy: np.ndarra
     speed = np.sqrt((vel[:, :2] ** 2).sum(axis=1))
     room = np.maximum(speed_xy - speed, 0.0) / ACC_FF_EASE_S
     norm = np.sqrt((acc[:, :2] ** 2).sum(axis=1))
-    speeding_up = acc[:, 0] * vel[:, 0] + acc[:, 1] * vel[:, 1] > 0.0
-    scale = np.where(speeding_up & (norm > room), room / np.maximum(norm, 1e-12), 1.0)
+    scale = np.where(norm > room, room / np.maximum(norm, 1e-12), 1.0)
     out = np.empty_like(acc)
     out[:, 0] = acc[:, 0] * scale
     out[:, 1] = acc[:, 1] * scale

@@ -412,3 +412,39 @@ def test_simulated_adsb_traffic_is_bounded():
     assert len(World.from_dict({"intruders": [one] * MAX_INTRUDERS}).intruders) == MAX_INTRUDERS
     with pytest.raises(SimError, match="intruders"):
         World.from_dict({"intruders": [one] * (MAX_INTRUDERS + 1)})
+
+
+def _fly_acceleration_setpoints(backend: str) -> list:
+    """Two vehicles in OFFBOARD 12 s: one at 5 m/s (MPC_XY_VEL_MAX 5) pushed by a 1e30 m/s^2
+    setpoint, one climbing at 3 m/s (MPC_Z_VEL_MAX_UP) pushed up by one. States after every frame."""
+    import numpy as np
+
+    from autopilot_sim.modes import FlightMode
+    from autopilot_sim.vehicle import OffboardTarget
+
+    fleet = Fleet(FleetConfig(vehicles=2, plant_backend=backend, param_overrides={"MPC_XY_VEL_MAX": 5.0}),
+                  World(spawn=[{"north_m": 0.0, "east_m": 0.0}, {"north_m": 0.0, "east_m": 30.0}]))
+    for v in fleet.vehicles:
+        assert v.arm().ok and v.takeoff(v.home_alt_amsl_m + 10.0).ok
+    while fleet.time_s < 12.0:
+        fleet.run_frame()
+    nan3 = np.full(3, np.nan)
+    pushes = [((5.0, 0.0, 0.0), (1e30, 0.0, 0.0)), ((0.0, 0.0, -3.0), (0.0, 0.0, -1e30))]
+    out = []
+    for _ in range(600):
+        for v, (vel, acc) in zip(fleet.vehicles, pushes, strict=True):
+            v.set_offboard_target(OffboardTarget(nan3, np.array(vel), np.array(acc), NAN, NAN, fleet.time_s))
+            if v.mode != FlightMode.OFFBOARD:
+                assert v.set_mode(FlightMode.OFFBOARD).ok
+        fleet.run_frame()
+        out.append(np.hstack([fleet.state.pos_ned_m, fleet.state.vel_ned_mps]))
+    return out
+
+
+def test_acceleration_setpoints_hold_the_velocity_limits_in_both_plants():
+    ref, fast = _fly_acceleration_setpoints("numpy"), _fly_acceleration_setpoints("numba")
+    assert max(float(abs(a - b).max()) for a, b in zip(ref, fast, strict=True)) <= 1e-9
+    horizontal = max(math.hypot(s[0, 3], s[0, 4]) for s in ref)
+    climb = max(-s[1, 5] for s in ref)
+    assert 3.0 <= horizontal <= 5.05, horizontal  # before: 9.8 m/s, at the tilt limit
+    assert 2.5 <= climb <= 3.05, climb  # before: 9.1 m/s
