@@ -187,10 +187,11 @@ class MissionExecutor:
         refuses its mission (or whose link gives up) fails the start with all of them on the ground."""
         async def upload(leg: VehicleLeg) -> None:
             first = self.resume_from.get(leg.sysid, 0)
-            if self.resume_from and self.gcs.vehicle(leg.sysid).in_air:
-                # A vehicle flies its uploaded mission on while the service is down: stop it before
-                # planning the rest from where it is, or it is metres further on (tens at a simulator's
-                # speed-up) by the time the new mission starts, outside the watchdog's first corridor.
+            if self.gcs.vehicle(leg.sysid).in_air:
+                # An airborne vehicle may be moving: one resumed after a restart flies its uploaded mission
+                # on (even with nothing recorded as reached yet). Stop it before planning from where it is,
+                # or it is metres further on (tens at a simulator's speed-up) by the time the new mission
+                # starts, outside the watchdog's first corridor.
                 await self.gcs.hold(leg.sysid)
                 await self._until_slow(leg.sysid)
             here = self._position(leg.sysid)
