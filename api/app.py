@@ -236,11 +236,11 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
                       type: Literal[KINDS] | None = None,
                       limit: Annotated[int, Query(ge=1, le=500)] = 50,
                       offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0) -> list[dict]:
-        return svc.list_missions(status, type, limit, offset)
+        return svc.reads.list_missions(status, type, limit, offset)
 
     @v1.get("/missions/{mission_id}", tags=["missions"], responses=errors(*READ, 404))
     def get_mission(mission_id: MissionId, _who: Observer) -> dict:
-        return svc.mission_dict(mission_id)
+        return svc.reads.mission_dict(mission_id)
 
     @v1.post("/missions/{mission_id}/abort", tags=["missions"], responses=errors(401, 403, 404, 409, 422))
     async def abort_mission(mission_id: MissionId, who: Commander) -> dict:
@@ -252,26 +252,26 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
 
     @v1.get("/missions/{mission_id}/result", tags=["results"], responses=errors(*READ, 404, 409))
     def mission_result(mission_id: MissionId, _who: Observer) -> dict:
-        return svc.result(mission_id)
+        return svc.reads.result(mission_id)
 
     @v1.get("/missions/{mission_id}/result/map.png", tags=["results"], response_class=Response,
             responses={**media("image/png", "the evaluated map", binary=True), **errors(*READ, 404, 409)})
     def mission_map(mission_id: MissionId, _who: Observer) -> Response:
-        media, data = svc.artifact(mission_id, "map.png")
+        media, data = svc.reads.artifact(mission_id, "map.png")
         return Response(data, media_type=media)
 
     @v1.get("/missions/{mission_id}/result.geojson", tags=["results"], response_class=Response,
             responses={**media("application/geo+json", "samples and the map as GeoJSON"),
                        **errors(*READ, 404, 409)})
     def mission_geojson(mission_id: MissionId, _who: Observer) -> Response:
-        media, data = svc.artifact(mission_id, "result.geojson")
+        media, data = svc.reads.artifact(mission_id, "result.geojson")
         return Response(data, media_type=media)
 
     @v1.get("/missions/{mission_id}/plan", tags=["missions"], response_class=JSONResponse,
             responses=errors(*READ, 404))
     def mission_plan(mission_id: MissionId, _who: Observer,
                      vehicle: Annotated[int | None, Query(ge=1, le=255)] = None) -> Response:
-        plan = svc.plan(mission_id)
+        plan = svc.reads.plan(mission_id)
         if vehicle is not None:
             if vehicle not in plan.sysids:
                 raise ServiceError(404, f"vehicle {vehicle} does not fly mission {mission_id} "
@@ -284,18 +284,18 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
 
     @v1.get("/dust/comparison", tags=["results"], responses=errors(*READ, 404, 409))
     async def dust_comparison(before: MissionRef, after: MissionRef, _who: Observer) -> dict:
-        return (await svc.dust_comparison(before, after)).result
+        return (await svc.reads.dust_comparison(before, after)).result
 
     @v1.get("/dust/comparison.png", tags=["results"], response_class=Response,
             responses={**media("image/png", "before, after and difference maps", binary=True),
                        **errors(*READ, 404, 409)})
     async def dust_comparison_png(before: MissionRef, after: MissionRef, _who: Observer) -> Response:
-        media, data = (await svc.dust_comparison(before, after)).artifacts["map.png"]
+        media, data = (await svc.reads.dust_comparison(before, after)).artifacts["map.png"]
         return Response(data, media_type=media)
 
     @v1.get("/watersheds/{name}/evaluation", tags=["results"], responses=errors(*READ, 404))
     def watershed_evaluation(name: WatershedName, _who: Observer) -> dict:
-        return svc.watershed(name)
+        return svc.reads.watershed(name)
 
     # -- fleet -------------------------------------------------------------------------------------
     @v1.get("/vehicles", tags=["fleet"], responses=errors(401))
@@ -319,7 +319,7 @@ def create_app(settings: ServiceSettings, service: Service | None = None,
 
     @v1.get("/audit", tags=["system"], responses=errors(401, 403, 422))
     def audit(_who: Commander, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
-        return svc.audit_log(limit)
+        return svc.reads.audit_log(limit)
 
     @v1.post("/officers/{name}/revoke", tags=["system"], responses=errors(401, 403, 404, 422))
     def revoke_officer(name: OfficerName, who: Commander) -> dict:

@@ -18,9 +18,7 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-import numpy as np
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
 
 from gcs.errors import GcsError
 from gcs.frames import FleetFrame
@@ -29,7 +27,7 @@ from gcs.obstacle_map import load_geojson
 from gcs.parameters import AUTOPILOT
 from mission import geo
 from mission.errors import MissionError, MissionValidationError
-from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
+from mission.evaluate import Evaluation, evaluate_mission
 from mission.executor import MissionExecutor
 from mission.plan import MissionPlan
 from mission.planner import FleetView, MissionLimits, plan_mission
@@ -48,9 +46,11 @@ from .db import (
     session_factory,
     utcnow,
 )
+from .errors import ServiceError
 from .fleet_commands import fleet_command
 from .metrics import Metrics
-from .records import DbJournal, DbRecorder, json_safe, mission_json, warm_up
+from .mission_reads import MissionReads, dust_survey_of, mission_or_404, sample_arrays
+from .records import DbJournal, DbRecorder, json_safe, warm_up
 from .workers import Worker, portable_view, warm_up_planner
 
 log = logging.getLogger("api")
@@ -64,14 +64,6 @@ PARAM_LIST_POLL_S = 2.0  # how often newly heard vehicles are looked for, to fet
 PARAM_LISTS_AT_ONCE = 8  # a large fleet's lists are fetched a few at a time, not all in one burst
 RESTORE_SETTLE_S = 0.5  # longer than a datagram stays on a radio link
 RESTORE_WAIT_S = 1800.0  # how long after a mission the service waits for its vehicles to land
-
-
-class ServiceError(Exception):
-    """An error the client caused; status is the HTTP status to answer with."""
-
-    def __init__(self, status: int, message: str):
-        super().__init__(message)
-        self.status, self.message = status, message
 
 
 @dataclass
@@ -111,6 +103,7 @@ class Service:
         self._frame: FleetFrame | None = None
         self._limits: MissionLimits | None = None
         self._evaluator = Worker("evaluation")
+        self.reads = MissionReads(self.sessions, self._off_loop)
         self._planner = Worker("planning")
         self._submitting = asyncio.Lock()  # one plan at a time: two must not pick the same idle vehicles
         self._principals: dict[str, tuple[float, Principal]] = {}  # token hash -> (expiry, principal)
@@ -276,7 +269,7 @@ class Service:
         self.audit(who, "mission.create", f"mission/{mission_id}", body, "accepted")
         self.metrics.missions_created.labels(spec.type).inc()
         self._launch(mission_id, plan, spec, resume_from=None, submitted_at=submitted_at)
-        return self.mission_dict(mission_id)
+        return self.reads.mission_dict(mission_id)
 
     def _check_comparable(self, before_id: int) -> None:
         with self.sessions() as s:
@@ -403,31 +396,11 @@ class Service:
         with self.sessions() as s:
             m = s.get(Mission, mission_id)
             spec = dict(m.spec)
-            samples = self._sample_arrays(s, mission_id)
+            samples = sample_arrays(s, mission_id)
             before = None
             if m.kind == "dust_monitoring" and spec.get("compare_with"):
-                before = self._dust_survey_of(s, int(spec["compare_with"]))
+                before = dust_survey_of(s, int(spec["compare_with"]))
         return await self._off_loop(evaluate_mission, plan, spec, samples, before)
-
-    def _dust_survey_of(self, s: Session, mission_id: int) -> tuple[dict, MissionPlan, dict] | None:
-        m = s.get(Mission, mission_id)
-        if m is None or m.plan is None:
-            return None
-        return dict(m.spec), MissionPlan.from_dict(m.plan), self._sample_arrays(s, mission_id)
-
-    @staticmethod
-    def _sample_arrays(s: Session, mission_id: int) -> dict[str, np.ndarray]:
-        rows = s.execute(select(Sample.vehicle_id, Sample.time_s, Sample.name, Sample.value, Sample.north_m,
-                                Sample.east_m, Sample.down_m, Sample.site_id)
-                         .where(Sample.mission_id == mission_id).order_by(Sample.id)).all()
-        if not rows:
-            return {"vehicle": np.empty(0, int), "time_s": np.empty(0), "name": np.empty(0, dtype=object),
-                    "value": np.empty(0), "ned_m": np.empty((0, 3)), "site": np.empty(0, int)}
-        cols = list(zip(*rows, strict=True))
-        return {"vehicle": np.array(cols[0], dtype=int), "time_s": np.array(cols[1], dtype=float),
-                "name": np.array(cols[2], dtype=object), "value": np.array(cols[3], dtype=float),
-                "ned_m": np.column_stack([cols[4], cols[5], cols[6]]).astype(float),
-                "site": np.array([-1 if x is None else x for x in cols[7]], dtype=int)}
 
     def _store_result(self, mission_id: int, ev: Evaluation) -> None:
         with self.sessions() as s:
@@ -503,7 +476,7 @@ class Service:
                 log.exception("flush failed")
 
     async def abort(self, mission_id: int, who: Principal) -> dict:
-        m = self.mission_dict(mission_id)
+        m = self.reads.mission_dict(mission_id)
         if m["status"] not in (*ACTIVE, "interrupted"):
             self.audit(who, "mission.abort", f"mission/{mission_id}", {}, f"refused: {m['status']}")
             raise ServiceError(409, f"mission {mission_id} is {m['status']}; only a queued, flying or interrupted "
@@ -521,11 +494,11 @@ class Service:
                 outcome = f"aborted; return failed: {exc}"
         self._set_status(mission_id, "aborted", message=f"aborted by {who.name}", finished=True)
         self.audit(who, "mission.abort", f"mission/{mission_id}", {}, outcome)
-        return self.mission_dict(mission_id)
+        return self.reads.mission_dict(mission_id)
 
     async def resume(self, mission_id: int, who: Principal, submitted_at: float) -> dict:
         with self.sessions() as s:
-            m = _mission_or_404(s, mission_id)
+            m = mission_or_404(s, mission_id)
             if m.status != "interrupted":
                 raise ServiceError(409, f"mission {mission_id} is {m.status}; only an interrupted mission resumes")
             plan = MissionPlan.from_dict(m.plan)
@@ -541,85 +514,8 @@ class Service:
         self._set_status(mission_id, "queued", message="resumed")
         self.audit(who, "mission.resume", f"mission/{mission_id}", {"from": progress}, "resumed")
         self._launch(mission_id, plan, spec, resume_from=progress, submitted_at=submitted_at)
-        return self.mission_dict(mission_id)
-
-    def mission_dict(self, mission_id: int) -> dict:
-        with self.sessions() as s:
-            m = _mission_or_404(s, mission_id)
-            return mission_json(m, m.sample_count or 0)
-
-    def list_missions(self, status: str | None, kind: str | None, limit: int, offset: int) -> list[dict]:
-        with self.sessions() as s:
-            q = select(Mission).order_by(Mission.id.desc()).limit(limit).offset(offset)
-            if status:
-                q = q.where(Mission.status == status)
-            if kind:
-                q = q.where(Mission.kind == kind)
-            return [mission_json(m, m.sample_count or 0, brief=True) for m in s.scalars(q).all()]
-
-    def result(self, mission_id: int) -> dict:
-        m = self.mission_dict(mission_id)
-        with self.sessions() as s:
-            r = s.get(MissionResult, mission_id)
-            if r is None:
-                raise ServiceError(409 if m["status"] != "done" else 404,
-                                   f"mission {mission_id} has no result yet (status {m['status']})")
-            return {"mission": m, **r.result}
-
-    def artifact(self, mission_id: int, name: str) -> tuple[str, bytes]:
-        m = self.mission_dict(mission_id)
-        with self.sessions() as s:
-            a = s.get(Artifact, (mission_id, name))
-            if a is None:
-                raise ServiceError(409 if m["status"] != "done" else 404,
-                                   f"mission {mission_id} has no {name} (status {m['status']})")
-            return a.media_type, a.data
-
-    def plan(self, mission_id: int) -> MissionPlan:
-        with self.sessions() as s:
-            m = _mission_or_404(s, mission_id)
-            return MissionPlan.from_dict(m.plan)
-
-    async def dust_comparison(self, before_id: int, after_id: int) -> Evaluation:
-        with self.sessions() as s:
-            for mid, phase in ((before_id, "before"), (after_id, "after")):
-                m = _mission_or_404(s, mid)
-                if m.kind != "dust_monitoring" or m.spec.get("phase") != phase:
-                    raise ServiceError(422, f"mission {mid} is not a '{phase}' dust survey")
-                if m.status != "done":
-                    raise ServiceError(409, f"mission {mid} is {m.status}, not done")
-            after = s.get(Mission, after_id)
-            before = self._dust_survey_of(s, before_id)
-            args = (MissionPlan.from_dict(after.plan), dict(after.spec), self._sample_arrays(s, after_id), before)
-        try:
-            return await self._off_loop(evaluate_mission, *args)
-        except MissionError as exc:
-            raise ServiceError(422, str(exc)) from exc
-
-    def watershed(self, name: str) -> dict:
-        with self.sessions() as s:
-            missions = [m for m in s.scalars(select(Mission).where(Mission.kind == "water_sampling",
-                                                                   Mission.status == "done")).all()
-                        if m.spec.get("watershed") == name]
-            if not missions:
-                raise ServiceError(404, f"no finished water-sampling mission for watershed {name!r}")
-            per_mission = [(m.id, m.spec.get("period", "normal"), m.spec.get("waterbody", "river"),
-                            self._sample_arrays(s, m.id)) for m in missions]
-        return evaluate_watershed_samples(name, per_mission)
-
-    def audit_log(self, limit: int) -> list[dict]:
-        with self.sessions() as s:
-            rows = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)).all()
-            return [{"at": r.at.isoformat(), "officer": r.officer, "action": r.action, "target": r.target,
-                     "detail": r.detail, "outcome": r.outcome} for r in rows]
+        return self.reads.mission_dict(mission_id)
 
     # -- fleet commands ------------------------------------------------------------------------------
     async def fleet_command(self, action: str, sysids: Iterable[int], who: Principal, **params) -> dict[int, dict]:
         return await fleet_command(self, action, sysids, who, **params)
-
-
-def _mission_or_404(s: Session, mission_id: int) -> Mission:
-    m = s.get(Mission, mission_id)
-    if m is None:
-        raise ServiceError(404, f"no mission {mission_id}")
-    return m
