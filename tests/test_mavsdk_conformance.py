@@ -54,9 +54,20 @@ async def discover(mav: Mavsdk, sysids: set[int], timeout_s: float = 20.0) -> di
 
 
 async def fly_like_a_user(system, sysid: int) -> dict:
-    """The PX4 SITL user story, asserting each step from MAVSDK's own telemetry."""
-    tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-    mission, param = MissionAsync(system), ParamAsync(system)
+    """The PX4 SITL user story (each step asserted from MAVSDK's own telemetry), with the plugins
+    destroyed here, before Mavsdk is: left to garbage collection, a plugin's __del__ can run in an
+    executor thread after Mavsdk.destroy() has freed what the plugin's handle points into, and the
+    native library aborts the process (seen once in a full run, in the three-vehicle test)."""
+    plugins = [TelemetryAsync(system), ActionAsync(system), OffboardAsync(system), MissionAsync(system),
+               ParamAsync(system)]
+    try:
+        return await _user_story(sysid, *plugins)
+    finally:
+        for plugin in plugins:
+            plugin.destroy()  # idempotent: the later __del__ does nothing
+
+
+async def _user_story(sysid: int, tel, action, offboard, mission, param) -> dict:
 
     health = await wait_for(tel.subscribe_health,
                             lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_local_position_ok
