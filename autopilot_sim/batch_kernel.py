@@ -25,8 +25,8 @@ import numba
 import numpy as np
 
 from .controller import (
-    ACC_FF_EASE_S,
     ACC_FF_MAX_MPS2,
+    ACC_FF_OVER_BAND_MPS,
     ATTITUDE_LAG_S,
     IDLE_THRUST_FRACTION,
     MIXER_TOL_N,
@@ -40,7 +40,7 @@ from .physics import GRAVITY_MPS2, LIFTOFF_TOL_MPS, Airframe
 C_MASS, C_ROTOR_MAX, C_MOTOR_TAU, C_DRAG_LIN, C_DRAG_QUAD, C_GRAVITY = 0, 1, 2, 3, 4, 5
 C_SETTLE, C_LAG, C_IDLE, C_MOTORS_FLYING, C_MOTORS_OFF = 6, 7, 8, 9, 10
 C_IX, C_IY, C_IZ = 11, 12, 13
-C_MIXER_TOL, C_LIFTOFF_TOL, C_ACC_FF_MAX, C_ACC_FF_EASE = 14, 15, 16, 17
+C_MIXER_TOL, C_LIFTOFF_TOL, C_ACC_FF_MAX, C_ACC_FF_BAND = 14, 15, 16, 17
 N_CONSTANTS = 18
 _FLOAT_MAX = np.finfo(np.float64).max  # what np.nan_to_num makes of +inf
 
@@ -74,7 +74,7 @@ def kernel_constants(airframe: Airframe) -> np.ndarray:
     c[C_MIXER_TOL] = MIXER_TOL_N
     c[C_LIFTOFF_TOL] = LIFTOFF_TOL_MPS
     c[C_ACC_FF_MAX] = ACC_FF_MAX_MPS2
-    c[C_ACC_FF_EASE] = ACC_FF_EASE_S
+    c[C_ACC_FF_BAND] = ACC_FF_OVER_BAND_MPS
     return c
 
 
@@ -137,7 +137,7 @@ def advance_plant(outer_at, dt_s,
     mixer_tol = c[C_MIXER_TOL]
     liftoff_tol = c[C_LIFTOFF_TOL]
     acc_ff_max = c[C_ACC_FF_MAX]
-    acc_ff_ease = c[C_ACC_FF_EASE]
+    acc_ff_band = c[C_ACC_FF_BAND]
     thrust_max = 4.0 * rotor_max
     gravity = c[C_GRAVITY]
     settle = c[C_SETTLE]
@@ -220,14 +220,15 @@ def advance_plant(outer_at, dt_s,
                     scale = acc_ff_max / max(peak, 1e-12)
                     a0, a1, a2 = a0 * scale, a1 * scale, a2 * scale
                 v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
-                room = max(speed_xy - np.sqrt(v0 * v0 + v1 * v1), 0.0) / acc_ff_ease
-                norm = np.sqrt(a0 * a0 + a1 * a1)
-                if norm > room:
-                    scale = room / max(norm, 1e-12)
-                    a0, a1 = a0 * scale, a1 * scale
-                acc_sp[i, 0], acc_sp[i, 1] = a0, a1
-                up_room = max(speed_up + v2, 0.0) / acc_ff_ease
-                acc_sp[i, 2] = min(max(a2, -up_room), max(speed_dn - v2, 0.0) / acc_ff_ease)
+                speed = np.sqrt(v0 * v0 + v1 * v1)
+                half = 0.5 * acc_ff_band
+                over = min(max((speed - speed_xy + half) / acc_ff_band, 0.0), 1.0)
+                ux, uy = v0 / max(speed, 1e-12), v1 / max(speed, 1e-12)
+                push = max(a0 * ux + a1 * uy, 0.0) * over
+                acc_sp[i, 0], acc_sp[i, 1] = a0 - push * ux, a1 - push * uy
+                over_up = min(max((-v2 - speed_up + half) / acc_ff_band, 0.0), 1.0)
+                over_dn = min(max((v2 - speed_dn + half) / acc_ff_band, 0.0), 1.0)
+                acc_sp[i, 2] = a2 - over_up * min(a2, 0.0) - over_dn * max(a2, 0.0)
                 yawrate_sp[i] = 0.0 if np.isnan(sp_yawrate[i]) else sp_yawrate[i]
                 kp[i, 0], kp[i, 1], kp[i, 2] = g_xy_vel_p[i], g_xy_vel_p[i], g_z_vel_p[i]
                 ki[i, 0], ki[i, 1], ki[i, 2] = g_xy_vel_i[i], g_xy_vel_i[i], g_z_vel_i[i]

@@ -102,13 +102,15 @@ IDLE_THRUST_FRACTION = 0.05
 SETTLE_TIME_S = 0.15  # time constant of the smoothed setpoint's final approach
 ATTITUDE_LAG_S = 0.12  # how long the tilt takes to follow a thrust-vector change
 MIXER_TOL_N = 1e-9  # see the mixer's yaw-room test
-# An acceleration setpoint is scaled down to this largest component (10 g, beyond any multicopter's
-# thrust and tilt, so what is flown saturates the same): the velocity-limit cut below then works on
-# numbers of the flight's size, not on 1e30s whose rounding would steer.
-ACC_FF_MAX_MPS2 = 100.0
-# Time the acceleration setpoint may take to close the gap to a velocity limit (see
-# _limit_acc_feedforward): a gain of 1/ACC_FF_EASE_S on the speed, near the velocity loop's own.
-ACC_FF_EASE_S = 0.5
+# An acceleration setpoint is scaled down to this largest component (2 g: more than the tilt limit
+# lets a multicopter fly horizontally, so what is flown saturates the same), so the velocity-limit
+# fade below works on numbers of a flight's size, not on 1e30s whose rounding would steer.
+ACC_FF_MAX_MPS2 = 20.0
+# Speed band, centred on a velocity limit, over which the part of an acceleration setpoint that pushes
+# further out is faded to nothing (see _limit_acc_feedforward). Its gain, ACC_FF_MAX_MPS2 / band
+# (40 1/s), stays well inside what the outer loop's step takes: 100 m/s^2 over 0.25 m/s chattered
+# and the numpy and compiled plants flew 0.18 m apart.
+ACC_FF_OVER_BAND_MPS = 0.5
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -137,28 +139,32 @@ def _speed_limits(sp: Setpoints, g: Gains) -> tuple[np.ndarray, np.ndarray, np.n
 
 def _limit_acc_feedforward(acc: np.ndarray, vel: np.ndarray, speed_xy: np.ndarray, speed_up: np.ndarray,
                            speed_dn: np.ndarray) -> np.ndarray:
-    """The acceleration setpoint cannot push past the velocity limits: its horizontal part is scaled
-    to at most (limit - speed) / ACC_FF_EASE_S, so to zero at the limit, and its vertical part is
-    kept within what MPC_Z_VEL_MAX_UP/DN leave, the same way. Continuous in the velocity, with
-    the velocity's direction left out: a projection on it has a gain growing as 1/speed (it shook
-    the vehicle sideways), and a test of the direction flips on round-off at hover (the numpy and
-    compiled plants then flew apart). Near the limit a braking feed-forward is cut too; the
-    velocity loop still brakes. PX4 adds the setpoint
-    unbounded (PositionControl::_velocityControl: only the tilt limits it), which let a 1e30 m/s^2
-    setpoint fly at the tilt limit's terminal speed, far past MPC_XY_VEL_MAX: stricter than PX4
-    on purpose. A setpoint within ACC_FF_MAX_MPS2 well below the limits is unchanged."""
+    """The acceleration setpoint cannot push a vehicle (much) past its velocity limits.
+
+    Up to a quarter of a metre per second below a limit it is PX4's, untouched: PositionControl::
+    _velocityControl adds it with only the tilt limiting it, and a feed-forward that carries drag at
+    cruise, close to MPC_XY_VEL_MAX, must keep working. Nearer and beyond, the part that pushes further
+    out (horizontally: along the velocity; vertically: up past MPC_Z_VEL_MAX_UP, down past
+    MPC_Z_VEL_MAX_DN) fades to nothing over ACC_FF_OVER_BAND_MPS centred on the limit, and the velocity
+    loop brings the speed back: a 1e30 m/s^2 setpoint flies about 0.35 m/s past the limit
+    (tests/test_emulator_bad_input.py), where PX4 flew it at the tilt limit's terminal speed. So much
+    is stricter than PX4 on purpose. First the setpoint is scaled down to ACC_FF_MAX_MPS2, so what
+    follows works on numbers of a flight's size."""
     peak = np.abs(acc).max(axis=1)
     acc = acc * np.where(peak > ACC_FF_MAX_MPS2, ACC_FF_MAX_MPS2 / np.maximum(peak, 1e-12), 1.0)[:, None]
     speed = np.sqrt((vel[:, :2] ** 2).sum(axis=1))
-    room = np.maximum(speed_xy - speed, 0.0) / ACC_FF_EASE_S
-    norm = np.sqrt((acc[:, :2] ** 2).sum(axis=1))
-    scale = np.where(norm > room, room / np.maximum(norm, 1e-12), 1.0)
+    half = 0.5 * ACC_FF_OVER_BAND_MPS
+    over = np.clip((speed - speed_xy + half) / ACC_FF_OVER_BAND_MPS, 0.0, 1.0)
+    ux = vel[:, 0] / np.maximum(speed, 1e-12)
+    uy = vel[:, 1] / np.maximum(speed, 1e-12)
+    push = np.maximum(acc[:, 0] * ux + acc[:, 1] * uy, 0.0) * over
     out = np.empty_like(acc)
-    out[:, 0] = acc[:, 0] * scale
-    out[:, 1] = acc[:, 1] * scale
-    up_room = np.maximum(speed_up + vel[:, 2], 0.0) / ACC_FF_EASE_S  # NED: climbing is negative
-    down_room = np.maximum(speed_dn - vel[:, 2], 0.0) / ACC_FF_EASE_S
-    out[:, 2] = np.minimum(np.maximum(acc[:, 2], -up_room), down_room)
+    out[:, 0] = acc[:, 0] - push * ux
+    out[:, 1] = acc[:, 1] - push * uy
+    over_up = np.clip((-vel[:, 2] - speed_up + half) / ACC_FF_OVER_BAND_MPS, 0.0, 1.0)  # NED: climbing is < 0
+    over_dn = np.clip((vel[:, 2] - speed_dn + half) / ACC_FF_OVER_BAND_MPS, 0.0, 1.0)
+    az = acc[:, 2]
+    out[:, 2] = az - over_up * np.minimum(az, 0.0) - over_dn * np.maximum(az, 0.0)
     return out
 
 
