@@ -33,7 +33,7 @@ lint: $(STAMP)
 
 # The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
 test: $(KERNEL_STAMP) lint postgresql-server
-	env -u PX4_SITL_BIN $(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+	env -u PX4_SITL_BIN $(PY) -m pytest -q --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
 test-px4: $(KERNEL_STAMP)
