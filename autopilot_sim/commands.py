@@ -92,6 +92,9 @@ class CommandTable:
         return v.reposition(p[4], p[5], alt, p[0] if not math.isnan(p[0]) else -1)
 
     def cmd_178(self, link, ep, p, frame):  # DO_CHANGE_SPEED
+        problem = checks.speed_problem(p[1])
+        if problem:
+            return self._refuse(link, 178, f"Change speed denied: {problem}")
         return link.vehicle.change_speed(p[1])
 
     def cmd_179(self, link, ep, p, frame):  # DO_SET_HOME

@@ -22,6 +22,9 @@ LON_LIMIT_DEG = 180.0
 # multicopter can be (the Dead Sea shore is -430 m, no multicopter ceiling reaches 10 km).
 ALT_AMSL_MIN_M = -1000.0
 ALT_AMSL_MAX_M = 10000.0
+# A commanded speed beyond any multicopter's (PX4 takes any positive DO_CHANGE_SPEED and lets the
+# position controller clamp it; a 1e30 m/s cruise then outlived the command into the next mission).
+SPEED_LIMIT_MPS = 100.0
 
 # Parameters (0-based, param1 = 0) each command reads. REQUIRED must be finite; OPTIONAL may also
 # be NaN ("unset" in MAVLink), never infinite. A command not listed reads no parameters.
@@ -73,6 +76,13 @@ def position_problem(lat_deg: float, lon_deg: float, alt_amsl_m: float = math.na
         return f"longitude {_shown(lon_deg)} out of range"
     if math.isinf(alt_amsl_m) or not (math.isnan(alt_amsl_m) or ALT_AMSL_MIN_M <= alt_amsl_m <= ALT_AMSL_MAX_M):
         return f"altitude {_shown(alt_amsl_m)} m AMSL out of range"
+    return None
+
+
+def speed_problem(speed_mps: float) -> str | None:
+    """Why a commanded speed is refused, or None (-1 'no change' and -2 'default' are MAVLink's)."""
+    if speed_mps > SPEED_LIMIT_MPS or (speed_mps < 0 and speed_mps not in (-1.0, -2.0)):
+        return f"speed {_shown(speed_mps)} m/s out of range"
     return None
 
 

@@ -48,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hogs", type=int, default=2, help="cpu_starvation: busy-loop processes beside the fleet")
     p.add_argument("--loss", type=float, default=0.3, help="lossy: drop probability each way")
     p.add_argument("--jitter-ms", type=float, default=100.0, help="lossy: uniform delay 0..this per datagram")
+    p.add_argument("--lossy-missions", default="dust,water,patrol", help="lossy: which missions to fly")
     p.add_argument("--lossy-speedup", type=float, default=2.0,
                    help="lossy: emulator speedup (the link's delays are wall-clock, so they weigh more when faster)")
     p.add_argument("--fuzz-examples", type=int, default=40,
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                 out = fault_sections.service_kill(workdir, args.vehicles, args.speedup, args.kills, args.seed)
             elif name == "lossy":
                 out = fault_sections.lossy(workdir, args.vehicles, args.lossy_speedup, args.loss, args.jitter_ms,
-                                           args.seed)
+                                           args.seed, tuple(k.strip() for k in args.lossy_missions.split(",")))
             elif name == "signing":
                 out = fault_sections.signing(workdir, args.seed)
             elif name == "api_fuzz":

@@ -107,7 +107,8 @@ def mission_body(kind: str, world: DemoWorld, vehicles: int) -> dict:
         sites = {"type": "FeatureCollection", "features": [
             {"type": "Feature", "properties": {"id": s},
              "geometry": {"type": "Point", "coordinates": world.lonlat(*world.sites_ne[s])}} for s in WATER_SITES]}
-        return {"type": "water_sampling", "name": "faults water", "vehicles": vehicles, "sites": sites,
+        return {"type": "water_sampling", "name": "faults water", "vehicles": min(vehicles, len(WATER_SITES)),
+                "sites": sites,
                 "period": "normal", "watershed": "faults", "altitude_m": 5.0, "speed_mps": 8.0, "hover_s": 2.0}
     if kind == "patrol":
         body = json.loads((DEMO_WORLD.parent.parent.parent / "examples" / "patrol.json").read_text())

@@ -27,7 +27,9 @@ NON_FINITE = (math.nan, math.inf, -math.inf)
 # Values no command field may take. NaN is left out where MAVLink gives it a meaning ("keep the
 # current value": DO_REPOSITION's position, NAV_LAND's), which a vehicle rightly obeys.
 INVALID_POSITION = (math.inf, -math.inf, 1e9, -1e9, 3.4e38)  # degrees / metres
-INVALID_INTERVAL_US = (math.nan, math.inf, -math.inf, -1e9, -7.0)  # only -1 (off) and 0 (default) are < 1
+# Any negative interval switches a stream off in PX4 (as -1 does): a valid command a vehicle obeys
+# from anyone while signing is off, so not fuzzing; what no autopilot may store is a non-number.
+INVALID_INTERVAL_US = (math.nan, math.inf, -math.inf)
 # Replies a vehicle owes the sender of a command (one per command): not amplification.
 ANSWERS = frozenset({"COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT"})
 # Parameters a forged PARAM_SET tries to poison; read back afterwards.

@@ -393,6 +393,13 @@ def test_positions_that_are_no_place():
     assert "altitude" in checks.position_problem(47.4, 8.5, -INF)
 
 
+def test_commanded_speeds_beyond_any_multicopter_are_refused():
+    assert checks.speed_problem(10.0) is None
+    assert checks.speed_problem(-1.0) is None and checks.speed_problem(-2.0) is None  # no change / default
+    assert "out of range" in checks.speed_problem(1e30)  # it outlived the command into the next mission
+    assert "out of range" in checks.speed_problem(-1e9)
+
+
 def test_loopback_bind_refuses_a_remote_it_cannot_reach():
     parser = argparse.ArgumentParser()
     add_arguments(parser)
