@@ -10,6 +10,7 @@ import random
 import time
 from pathlib import Path
 
+import httpx
 import pymap3d
 from sqlalchemy import create_engine, select
 
@@ -115,8 +116,9 @@ def mavlink_fuzz(workdir: Path, vehicles: int, speedup: float, datagrams: int, s
         corrupted += [f"vehicle {s}: parameter {n} {v} -> {params_after.get(s, {}).get(n)}"
                       for s, vals in params_before.items() for n, v in vals.items()
                       if params_after.get(s, {}).get(n) != v]
-        with stack.client() as c:
-            metrics = c.get("/metrics").text if alive["service"] else ""
+        # /metrics sits at the service's root, beside /healthz, not under /api/v1
+        metrics = httpx.get(stack.service.url + "/metrics", timeout=30.0,
+                            headers={"Authorization": f"Bearer {stack.token}"}).text if alive["service"] else ""
         dropped = [line for line in metrics.splitlines() if line.startswith("uavc_mavlink_dropped")]
         run = fly(stack, "dust") if all(alive.values()) else MissionRun(None, "not flown")
         tracebacks = stack.sim.log().count("Traceback") + stack.service.log_path.read_text().count("Traceback")
