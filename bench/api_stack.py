@@ -128,6 +128,7 @@ class ServiceProcess:
     gcs_port: int
     time_scale: float
     log_path: Path
+    vehicles: int | None = None  # admit exactly system ids 1..vehicles (--allow-vehicles), as `up` does
     extra_args: list[str] = field(default_factory=list)
     proc: subprocess.Popen | None = None
 
@@ -139,6 +140,8 @@ class ServiceProcess:
         cmd = [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port), "--db", self.db_url,
                "--connect", f"udpin://127.0.0.1:{self.gcs_port}", "--time-scale", str(self.time_scale),
                "--log-level", "warning", *self.extra_args]
+        if self.vehicles is not None:
+            cmd += ["--allow-vehicles", f"1-{self.vehicles}"]
         with open(self.log_path, "a") as log:
             self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=_env())
 
@@ -192,8 +195,7 @@ def local_stack(vehicles: int = 5, speedup: float = 4.0, world: Path = DEMO_WORL
         sim = EmulatorProcess(vehicles, speedup, gcs_port, base, workdir / "sim.log", world)
         sim.start()
         cleanup.callback(sim.stop)
-        service = ServiceProcess(free_tcp_port(), db_url, gcs_port, speedup, workdir / "service.log",
-                                 extra_args=["--allow-vehicles", f"1-{vehicles}"])  # exactly the emulated fleet
+        service = ServiceProcess(free_tcp_port(), db_url, gcs_port, speedup, workdir / "service.log", vehicles)
         service.start()
         # Registered after the emulator's callback, so it runs first: the service stops while its vehicles
         # still answer, as it would in operation.

@@ -87,8 +87,7 @@ def fault_stack(workdir: Path, vehicles: int, speedup: float,
                                           "--param", f"BAT1_CAPACITY={battery_mah:g}"])
         sim.start()
         cleanup.callback(sim.stop)
-        service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log",
-                                 extra_args=["--allow-vehicles", f"1-{vehicles}"])  # exactly the emulated fleet
+        service = ServiceProcess(free_tcp_port(), db_url, service_gcs, speedup, workdir / "service.log", vehicles)
         service.start()
         cleanup.callback(service.stop)
         service.wait_ready(vehicles, ready_timeout_s, {"emulator": sim})
