@@ -13,8 +13,9 @@ it is in the air, and the autopilot's MISSION_ITEM_REACHED.
     then "pH", "COD", "TP", "NH3N", "DO" for PLD_WATER_PERIOD, and a STATUSTEXT;
   - the parameter protocol for its own component id only (target_component 191), with PX4's
     bytewise INT32 encoding;
-  - every PM2.5 reading also in an onboard log per flight, fetched with MAVLink's log protocol
-    (payload_log), so readings lost on the link are not lost.
+  - every reading (PM2.5, and each water sample's SITE and indicators) also in an onboard log
+    per flight, fetched with MAVLink's log protocol (payload_log), so readings lost on the link
+    are not lost.
 
 `PayloadComponent` is pure: callers feed it time, state and decoded messages and send what it
 returns, so the emulator and the standalone process share every decision.
@@ -112,7 +113,7 @@ class PayloadComponent:
         self._next_pm25_s = 0.0
         self._pending: list[tuple[object, str]] = []
         self.samples_taken = 0
-        self.log = ReadingLog()  # every PM2.5 reading, one log per flight (payload_log)
+        self.log = ReadingLog()  # every reading, one log per flight (payload_log)
         self._was_in_air = False
 
     # -- periodic ----------------------------------------------------------------------------
@@ -138,7 +139,7 @@ class PayloadComponent:
             value = float(self.world.pm25_at(np.asarray(pos_ned, dtype=float).reshape(1, 3), phase)[0])
             if math.isfinite(value):
                 value = max(value + self.world.pm25_noise_ugm3 * self.rng.standard_normal(), 0.0)
-                self.log.record(boot_ms, value, pos_ned)
+                self.log.record(boot_ms, "PM25", value, pos_ned)
                 out.append(_named(boot_ms, "PM25", value))
         return out
 
@@ -164,9 +165,12 @@ class PayloadComponent:
         if truth is None:
             return [_text(M.MAV_SEVERITY_WARNING, f"Sampling failed: site {site.id} has no {period} data")]
         noise = self.world.water_noise_fraction
-        out = [_named(boot_ms, "SITE", float(site.id))]
-        for name, value in truth.items():
-            out.append(_named(boot_ms, name, float(value * (1.0 + noise * self.rng.standard_normal()))))
+        readings = [("SITE", float(site.id))]
+        readings += [(name, float(value * (1.0 + noise * self.rng.standard_normal()))) for name, value in truth.items()]
+        out = []
+        for name, value in readings:
+            self.log.record(boot_ms, name, value, pos_ned)
+            out.append(_named(boot_ms, name, value))
         out.append(_text(M.MAV_SEVERITY_INFO, f"Water sample taken at site {site.id}"))
         self.samples_taken += 1
         return out

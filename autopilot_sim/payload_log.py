@@ -7,8 +7,8 @@ starts one per arming), served with the standard LOG_REQUEST_LIST / LOG_ENTRY /
 LOG_REQUEST_DATA / LOG_DATA exchange of the payload's own component id.
 
 A record is gcs.log_download.READING_RECORD (the ground station reads what this writes):
-time_boot_ms, value, and the vehicle's local north, east, down (metres) when the reading was
-taken; the name of the reading is the log's (PM25).
+time_boot_ms, the reading's name (PM25, or SITE and the five water indicators of a sample, which
+share one time), its value, and the vehicle's local north, east, down (metres) when it was taken.
 """
 
 from __future__ import annotations
@@ -17,12 +17,11 @@ from collections import deque
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.log_download import CHUNK
-from gcs.log_download import READING_RECORD as RECORD
+from gcs.log_download import CHUNK, READING_RECORD, pack_reading
 
 M = mavlink
 MAX_LOGS = 16  # the oldest flight's log goes when a 17th flight starts
-MAX_LOG_BYTES = 1 << 20  # per flight (about 14 h at 2 Hz): readings beyond are not logged
+MAX_LOG_BYTES = 1 << 20  # per flight (about 4.8 h at 2 Hz): readings beyond are not logged
 PER_POLL = 20  # LOG_DATA messages per poll, so a download never floods the link
 
 
@@ -37,12 +36,12 @@ class ReadingLog:
             self.first_id += 1
         self.logs.append(bytearray())
 
-    def record(self, boot_ms: int, value: float, pos_ned) -> None:
+    def record(self, boot_ms: int, name: str, value: float, pos_ned) -> None:
         if not self.logs:
             self.start_flight()
         log = self.logs[-1]
-        if len(log) + RECORD.size <= MAX_LOG_BYTES:
-            log += RECORD.pack(int(boot_ms) & 0xFFFFFFFF, float(value), *(float(x) for x in pos_ned[:3]))
+        if len(log) + READING_RECORD.size <= MAX_LOG_BYTES:
+            log += pack_reading(boot_ms, name, value, pos_ned)
 
     def _log(self, log_id: int) -> bytearray | None:
         k = log_id - self.first_id

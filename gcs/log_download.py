@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import struct
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -21,10 +22,33 @@ if TYPE_CHECKING:
 
 M = mavlink
 CHUNK = 90
-# One reading in the payload's log (autopilot_sim.payload_log writes it): time_boot_ms, value, and the
-# vehicle's local north, east, down in metres when it was taken.
-READING_RECORD = struct.Struct("<Iffff")
+# One reading in the payload's log (autopilot_sim.payload_log writes it): time_boot_ms, the reading's
+# name as NAMED_VALUE_FLOAT carries it (10 bytes, NUL-padded), its value, and the vehicle's local north,
+# east, down in metres when it was taken.
+READING_RECORD = struct.Struct("<I10sffff")
 QUIET_S = 0.5  # a request's stream is over once it is silent this long
+
+
+@dataclass(frozen=True)
+class LoggedReading:
+    boot_ms: int
+    name: str
+    value: float
+    ned: tuple[float, float, float]
+
+
+def pack_reading(boot_ms: int, name: str, value: float, ned) -> bytes:
+    return READING_RECORD.pack(int(boot_ms) & 0xFFFFFFFF, name.encode()[:10], float(value),
+                               *(float(x) for x in ned[:3]))
+
+
+def unpack_readings(data: bytes) -> list[LoggedReading]:
+    """Every whole record of a log, in the order they were written (a torn last record is left out)."""
+    out = []
+    for k in range(0, len(data) - READING_RECORD.size + 1, READING_RECORD.size):
+        boot_ms, name, value, n, e, d = READING_RECORD.unpack_from(data, k)
+        out.append(LoggedReading(boot_ms, name.split(b"\0", 1)[0].decode("ascii", "replace"), value, (n, e, d)))
+    return out
 
 
 async def list_logs(gcs: GroundControl, sysid: int, component: int, timeout_s: float = 10.0) -> dict[int, int]:

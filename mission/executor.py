@@ -34,14 +34,14 @@ from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl, MissionItem
 
 from .errors import MissionError
-from .log_recovery import LiveReadings, recover_readings
+from .log_recovery import LiveReadings, fetch_flight_log, missing_pm25, missing_water_samples
 from .plan import REL_ALT, MissionPlan, VehicleLeg
 from .preflight import PAYLOAD, VehicleSetup
 from .watchdog import Alarm, ItemTarget, ProgressWatchdog
+from .water_eval import INDICATORS as WATER_INDICATORS
 
 M = mavlink
 log = logging.getLogger("mission")
-WATER_INDICATORS = ("pH", "COD", "TP", "NH3N", "DO")
 TRACK_PERIOD_S = 0.5
 PATROL_RADIUS_M = 1.5
 
@@ -88,6 +88,7 @@ class MissionExecutor:
         self._origins: dict[int, np.ndarray] = {}
         self._pending_water: dict[int, dict] = {}
         self._live_pm25: dict[int, LiveReadings] = {}  # readings kept from the live stream, by vehicle
+        self._payload_clock: dict[int, LiveReadings] = {}  # any live payload reading: its time_boot_ms -> mission time
         # (vehicle, site) whose readings are stored: by this run, or (sampled_sites) by the run a
         # resume continues. A resumed vehicle re-flies from its last recorded item, which may be a site
         # it had already sampled: its second reading would be a duplicate.
@@ -125,6 +126,7 @@ class MissionExecutor:
         except GcsError:
             return
         now = self.mission_time_s()
+        self._payload_clock.setdefault(sysid, LiveReadings()).add(msg.time_boot_ms, now)
         if name == "PM25" and self.plan.kind == "dust_monitoring":
             if self._working(sysid):
                 self.recorder.sample(SampleRecord(sysid, now, "PM25", float(msg.value), *map(float, pos)))
@@ -144,9 +146,11 @@ class MissionExecutor:
                 log.info("vehicle %d: site %d reading outside a site hover (item %d) ignored", sysid, site,
                          v.mission_seq)
                 return  # e.g. a transit waypoint above the site: the sample belongs to the hover
-            self._pending_water[sysid] = {"site": site, "pos": pos, "values": {}}
+            self._pending_water[sysid] = {"site": site, "pos": pos, "values": {}, "boot_ms": msg.time_boot_ms}
         elif name in WATER_INDICATORS and sysid in self._pending_water:
             pending = self._pending_water[sysid]
+            if pending["boot_ms"] != msg.time_boot_ms:
+                return  # another sample's reading (its SITE was lost): never mixed into this site's
             pending["values"][name] = float(msg.value)
             if len(pending["values"]) == len(WATER_INDICATORS):
                 p = pending["pos"]
@@ -369,20 +373,40 @@ class MissionExecutor:
         if self.on_flying:
             self.on_flying()
         outcome = await self._watch_legs(legs)
-        if self.plan.kind == "dust_monitoring":
+        if self.plan.kind in ("dust_monitoring", "water_sampling"):
             await self._recover_readings(legs)
         return outcome
 
     async def _recover_readings(self, legs: list[VehicleLeg]) -> None:
-        """What the link lost of the PM2.5 stream, from each payload's onboard log, all at once."""
-        async def one(s: int) -> None:
-            def record(t: float, value: float, ned: np.ndarray) -> None:
-                self.recorder.sample(SampleRecord(s, t, "PM25", float(value), *map(float, ned)))
+        """What the link lost of the payload's readings, from each payload's onboard log, all at once."""
+        await asyncio.gather(*(self._recover_vehicle(leg) for leg in legs if leg.sysid in self._origins))
 
-            await recover_readings(self.gcs, s, PAYLOAD, self._live_pm25.get(s, LiveReadings()), self._origins[s],
-                                   record)
-
-        await asyncio.gather(*(one(leg.sysid) for leg in legs if leg.sysid in self._origins))
+    async def _recover_vehicle(self, leg: VehicleLeg) -> None:
+        s, origin = leg.sysid, self._origins[leg.sysid]
+        if self.plan.kind == "dust_monitoring" and not self._live_pm25.get(s, LiveReadings()).times:
+            return  # no survey span to fill
+        if self.plan.kind == "water_sampling" and all((s, site) in self._sampled for site in leg.site_ids):
+            return  # every site of the leg is stored already
+        readings = await fetch_flight_log(self.gcs, s, PAYLOAD)
+        if self.plan.kind == "dust_monitoring":
+            found = missing_pm25(readings, self._live_pm25[s])
+            for t, r in found:
+                self.recorder.sample(SampleRecord(s, t, "PM25", float(r.value), *map(float, origin + r.ned)))
+        else:
+            sites = {int(k): (float(p[0]), float(p[1])) for k, p in self.plan.extra.get("sites", {}).items()}
+            sampled = {site for v, site in self._sampled if v == s}
+            found = missing_water_samples(readings, set(leg.site_ids), sampled, sites, (origin[0], origin[1]))
+            clock = self._payload_clock.get(s, LiveReadings())
+            for sample in found:
+                t = clock.mission_time(sample.boot_ms)
+                t = self.mission_time_s() if t is None else t
+                where = origin + np.asarray(sample.ned)
+                for name, value in sample.values.items():
+                    self.recorder.sample(SampleRecord(s, t, name, float(value), *map(float, where),
+                                                      site_id=sample.site))
+                self._sampled.add((s, sample.site))
+        log.info("vehicle %d: %d %s the link lost taken from the payload's log", s, len(found),
+                 "readings" if self.plan.kind == "dust_monitoring" else "water samples")
 
     def _log_stage(self, stage: str) -> None:
         """How long the start has taken so far: on a lossy link, which step holds the first setpoint up."""

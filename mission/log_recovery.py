@@ -1,22 +1,31 @@
-"""PM2.5 readings the link lost, taken back from the payload's onboard log after the survey.
+"""Readings the link lost, taken back from the payload's onboard log after the flight.
 
 Live readings (NAMED_VALUE_FLOAT) carry the payload's time_boot_ms; the log holds every reading
-with the same time and the vehicle's local position when it was taken. After the survey the log
-of the flight is fetched (gcs.log_download) and every reading the live stream missed, inside the
-span of the live readings that counted as survey work, is added with its logged position.
+with the same time, its name and the vehicle's local position when it was taken. After the
+mission the log of the vehicle's flight is fetched (gcs.log_download) and:
+
+  - PM2.5: every reading the live stream missed, inside the span of the live readings that
+    counted as survey work, is added with its logged position;
+  - water: every site of the vehicle's leg that has no complete live sample is taken from the
+    log (SITE and the five indicators share one time_boot_ms), nearest the site if the payload
+    sampled it twice.
+
+Choosing what to add (`missing_pm25`, `missing_water_samples`) is pure; only `fetch_flight_log`
+talks to the vehicle.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import math
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from gcs.errors import GcsError
 from gcs.ground_control import GroundControl
-from gcs.log_download import READING_RECORD, fetch_log, list_logs
+from gcs.log_download import LoggedReading, fetch_log, list_logs, unpack_readings
+
+from .water_eval import INDICATORS
 
 log = logging.getLogger("mission")
 
@@ -30,33 +39,81 @@ class LiveReadings:
     def add(self, boot_ms: int, mission_time_s: float) -> None:
         self.times[int(boot_ms)] = float(mission_time_s)
 
+    def mission_time(self, boot_ms: int) -> float | None:
+        """The mission time of a payload time, from the nearest live reading (None without any)."""
+        if not self.times:
+            return None
+        nearest = min(self.times, key=lambda b: abs(b - boot_ms))
+        return self.times[nearest] + (boot_ms - nearest) / 1000.0
 
-async def recover_readings(gcs: GroundControl, sysid: int, component: int, live: LiveReadings,
-                           origin_ned: np.ndarray, record: Callable[[float, float, np.ndarray], None],
-                           timeout_s: float = 60.0) -> int:
-    """Fetch the vehicle's last flight log and record(mission_time_s, value, fleet_ned) for every
-    reading the live stream lost within its survey span. Returns how many were recovered."""
-    if not live.times:
-        return 0
-    first, last = min(live.times), max(live.times)
+
+@dataclass(frozen=True)
+class LoggedSample:
+    """One water sample from the log: its site, the five indicators, where it was taken (local NED)."""
+
+    site: int
+    boot_ms: int
+    values: dict[str, float]
+    ned: tuple[float, float, float]
+
+
+async def fetch_flight_log(gcs: GroundControl, sysid: int, component: int,
+                           timeout_s: float = 60.0) -> list[LoggedReading]:
+    """Every reading of the component's latest log ([] when it has none or the link gave up: the
+    live readings then stand alone, which is said in the log)."""
     try:
         logs = await list_logs(gcs, sysid, component)
         if not logs:
-            return 0
+            return []
         log_id = max(logs)
         data = await fetch_log(gcs, sysid, component, log_id, logs[log_id], timeout_s)
     except GcsError as exc:
         log.warning("vehicle %d: payload log not fetched (%s); only the live readings are kept", sysid, exc)
-        return 0
+        return []
+    return unpack_readings(data)
+
+
+def missing_pm25(readings: Iterable[LoggedReading], live: LiveReadings) -> list[tuple[float, LoggedReading]]:
+    """(mission time, reading) of each logged PM2.5 reading the live stream lost within its span."""
+    if not live.times:
+        return []
+    first, last = min(live.times), max(live.times)
     t_first = live.times[first]
-    recovered = 0
-    size = READING_RECORD.size
-    for k in range(0, len(data) - size + 1, size):
-        boot_ms, value, n, e, d = READING_RECORD.unpack_from(data, k)
-        if boot_ms in live.times or not first <= boot_ms <= last:
+    return [(t_first + (r.boot_ms - first) / 1000.0, r) for r in readings
+            if r.name == "PM25" and r.boot_ms not in live.times and first <= r.boot_ms <= last]
+
+
+def logged_water_samples(readings: Iterable[LoggedReading]) -> list[LoggedSample]:
+    """Complete samples of the log: a SITE followed by every indicator at the same time."""
+    out: list[LoggedSample] = []
+    current: tuple[LoggedReading, dict[str, float]] | None = None
+    for r in readings:
+        if r.name == "SITE":
+            current = (r, {})
+        elif current is not None and r.name in INDICATORS and r.boot_ms == current[0].boot_ms:
+            current[1][r.name] = r.value
+            if len(current[1]) == len(INDICATORS):
+                site = current[0]
+                if math.isfinite(site.value):
+                    out.append(LoggedSample(int(round(site.value)), site.boot_ms, dict(current[1]), site.ned))
+                current = None
+    return out
+
+
+def missing_water_samples(readings: Iterable[LoggedReading], leg_sites: Collection[int],
+                          sampled: Collection[int], site_ne: Mapping[int, tuple[float, float]],
+                          origin_ne: tuple[float, float]) -> list[LoggedSample]:
+    """The logged sample of each site of the leg that has none stored yet (`sampled`). A site the
+    payload sampled twice (a transit point low over it, then the hover) keeps the sample taken
+    nearest the site; site_ne is each site in the fleet frame, origin_ne the vehicle's local origin
+    there."""
+    best: dict[int, tuple[float, LoggedSample]] = {}
+    for s in logged_water_samples(readings):
+        if s.site not in leg_sites or s.site in sampled:
             continue
-        record(t_first + (boot_ms - first) / 1000.0, value, origin_ned + np.array([n, e, d]))
-        recovered += 1
-    log.info("vehicle %d: %d readings the link lost taken from the payload's log (%d live)", sysid, recovered,
-             len(live.times))
-    return recovered
+        where = site_ne.get(s.site)
+        miss = 0.0 if where is None else math.hypot(origin_ne[0] + s.ned[0] - where[0],
+                                                    origin_ne[1] + s.ned[1] - where[1])
+        if s.site not in best or miss < best[s.site][0]:
+            best[s.site] = (miss, s)
+    return [sample for _miss, sample in sorted(best.values(), key=lambda b: b[1].boot_ms)]

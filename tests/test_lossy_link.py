@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as M
 from autopilot_sim.payload import COMPID as PAYLOAD
 from bench.lossy_relay import TO_SERVICE, TO_VEHICLE, LossyRelay
 from gcs.ground_control import GroundControl
-from gcs.log_download import READING_RECORD, fetch_log, list_logs
+from gcs.log_download import fetch_log, list_logs, unpack_readings
 
 from .stack import run_stack, wait_until
 
@@ -189,7 +189,7 @@ def _logged_readings(port: int, sysid: int) -> list[float]:
             data = await fetch_log(gcs, sysid, PAYLOAD, max(logs), logs[max(logs)])
         finally:
             await gcs.close()
-        return [READING_RECORD.unpack_from(data, k)[1] for k in range(0, len(data), READING_RECORD.size)]
+        return [r.value for r in unpack_readings(data) if r.name == "PM25"]
 
     return asyncio.run(read())
 

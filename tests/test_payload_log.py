@@ -6,11 +6,14 @@ from __future__ import annotations
 import asyncio
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as m
 
 from autopilot_sim.payload import COMPID, PayloadComponent
 from autopilot_sim.world import World
-from gcs.log_download import CHUNK, READING_RECORD, fetch_log, list_logs
+from gcs.log_download import CHUNK, READING_RECORD, LoggedReading, fetch_log, list_logs, unpack_readings
+from mission.log_recovery import LiveReadings, logged_water_samples, missing_pm25, missing_water_samples
+from mission.water_eval import INDICATORS
 
 from .test_payload_component import WORLD
 
@@ -47,9 +50,10 @@ def test_every_reading_sent_is_in_the_flight_log_and_served_in_chunks():
         chunks += [msg for _peer, msg in out]
     assert [c.ofs for c in chunks] == list(range(0, sizes[0], CHUNK))
     data = b"".join(bytes(c.data[:c.count]) for c in chunks)
-    records = [READING_RECORD.unpack_from(data, k) for k in range(0, len(data), READING_RECORD.size)]
-    assert [r[1] for r in records] == [np.float32(v) for v in first]  # the values sent live, in order
-    assert records[3][0] == 1500 and records[3][2:] == (15.0, 2.0, -20.0)  # time and position logged
+    records = unpack_readings(data)
+    assert [r.value for r in records] == [np.float32(v) for v in first]  # the values sent live, in order
+    assert {r.name for r in records} == {"PM25"}
+    assert records[3].boot_ms == 1500 and records[3].ned == (15.0, 2.0, -20.0)  # time and position logged
 
     # A new request replaces the one being served; an unknown log gets nothing.
     p.handle(m.MAVLink_log_request_data_message(3, COMPID, 0, 0, sizes[0]), "gcs")
@@ -109,6 +113,48 @@ def test_the_ground_station_gets_the_whole_log_through_a_lossy_link():
 
     logs, data = asyncio.run(download())
     assert logs == {0: len(sent) * READING_RECORD.size}
-    values = [READING_RECORD.unpack_from(data, k)[1] for k in range(0, len(data), READING_RECORD.size)]
-    assert values == [np.float32(v) for v in sent]
+    assert [r.value for r in unpack_readings(data)] == [np.float32(v) for v in sent]
     assert link.sent > 3  # the loss was made up by requests again, not by luck
+
+
+def test_water_samples_are_logged_and_the_lost_ones_chosen_from_the_log():
+    """A water sample's six readings share one time in the log, so the ground station can take a
+    sample the link lost from it; a site stored live, or not on the vehicle's leg, is left alone,
+    and a site the payload sampled twice keeps the reading taken nearest the site."""
+    p = _component()
+    p.poll(0.0, 0, True, np.array([0.0, 0.0, -5.0]))  # takeoff starts the flight's log
+    sent = p.on_item_reached(2, 4000, True, np.array([5.0, 1.0, -5.0]))  # 1.4 m from site 4
+    again = p.on_item_reached(3, 9000, True, np.array([6.2, 0.1, -4.0]))  # 0.2 m: the better sample
+    log = p.log.logs[-1]
+    records = unpack_readings(bytes(log))
+    water = [r for r in records if r.name != "PM25"]
+    assert [r.name for r in water] == ["SITE", "pH", "COD", "TP", "NH3N", "DO"] * 2
+    live = {x.name: x.value for x in sent if x.get_type() == "NAMED_VALUE_FLOAT"}
+    assert {r.name: r.value for r in water[:6]} == {k: np.float32(v) for k, v in live.items()}
+
+    samples = logged_water_samples(records)
+    assert [(s.site, s.boot_ms) for s in samples] == [(4, 4000), (4, 9000)]
+    site_ne = {4: (16.0, 10.0)}  # the vehicle's local origin sits at (10, 10) in the fleet frame
+    chosen = missing_water_samples(records, {4}, set(), site_ne, (10.0, 10.0))
+    assert [(s.site, s.boot_ms) for s in chosen] == [(4, 9000)]
+    assert set(chosen[0].values) == set(INDICATORS)
+    assert missing_water_samples(records, {4}, {4}, site_ne, (10.0, 10.0)) == []  # stored live already
+    assert missing_water_samples(records, {5, 6}, set(), site_ne, (10.0, 10.0)) == []  # another vehicle's site
+    assert again  # (the second sample was really taken)
+
+    # A sample cut short (its last indicator never logged) or mixed with another time is no sample.
+    torn = records[:-1] + [LoggedReading(9001, "DO", 6.5, (6.2, 0.1, -4.0))]
+    assert [(s.site, s.boot_ms) for s in logged_water_samples(torn)] == [(4, 4000)]
+
+
+def test_pm25_readings_lost_live_are_taken_from_the_log_within_the_live_span():
+    p = _component()
+    _fly(p, 10.0)
+    records = unpack_readings(bytes(p.log.logs[-1]))
+    assert len(records) == 20
+    live = LiveReadings()
+    for k in (2, 3, 5, 9, 14):  # what the link let through, at mission times 100 s + 0.5 s steps
+        live.add(records[k].boot_ms, 100.0 + 0.5 * (k - 2))
+    found = missing_pm25(records, live)
+    assert [r.boot_ms for _t, r in found] == [records[k].boot_ms for k in (4, 6, 7, 8, 10, 11, 12, 13)]
+    assert found[0][0] == pytest.approx(101.0)  # on the live readings' clock
