@@ -62,6 +62,9 @@ def _signing_key(text: str) -> bytes:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=1, help="number of quadrotors (at most 250 per emulator)")
     p.add_argument("--sysid-base", type=int, default=1, help="system id of vehicle 0 (default 1)")
+    p.add_argument("--spawn-slot-base", type=int, default=0,
+                   help="vehicle k stands on the world's spawn slot BASE+k (default 0): a second emulator of the"
+                        " same world, on another GCS network, continues the first one's grid")
     p.add_argument("--world", help="world JSON file (obstacles, intruders, PM2.5 field, water sites)")
     p.add_argument("--home", type=_home, help="world origin LAT,LON,ALT (overrides the world file)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
@@ -125,6 +128,7 @@ def build_server(args: argparse.Namespace) -> SimServer:
         raise SimError("--wind wants N,E,D in m/s") from exc
     config = FleetConfig(
         vehicles=args.vehicles, sysid_base=args.sysid_base, physics_hz=args.physics_hz, seed=args.seed,
+        spawn_slot_base=getattr(args, "spawn_slot_base", 0),
         wind_ned_mps=wind,
         disturbance_mps2=args.disturbance,
         param_overrides={**({"SIM_EST_NOISE": 1.0} if getattr(args, "noise", False) else {}), **dict(args.param)},

@@ -42,6 +42,7 @@ TKO_DISARMED, TKO_SPOOLUP, TKO_READY, TKO_RAMPUP, TKO_FLIGHT = range(5)
 class FleetConfig:
     vehicles: int = 1
     sysid_base: int = 1  # vehicle k is MAVLink system sysid_base + k
+    spawn_slot_base: int = 0  # vehicle k spawns at the world's slot spawn_slot_base + k
     physics_hz: float = 250.0
     frame_hz: float = 50.0
     seed: int = 0
@@ -102,7 +103,9 @@ class Fleet:
         self._step_count = 0
         h = self.world.home
         self.frame = LocalFrame(h.lat_deg, h.lon_deg, h.alt_m)
-        spawn, yaw = self.world.spawn_positions(n)
+        if config.spawn_slot_base < 0:
+            raise SimError(f"spawn_slot_base must be 0 or more, got {config.spawn_slot_base}")
+        spawn, yaw = self.world.spawn_positions(n, first_slot=config.spawn_slot_base)
         self.origins_ned = spawn.copy()
         self.state = FleetState.at_rest(spawn, yaw)
         self.airframe = config.airframe

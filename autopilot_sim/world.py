@@ -211,17 +211,19 @@ class World:
         return world
 
     # -- queries -----------------------------------------------------------------------------
-    def spawn_positions(self, n: int, spacing_m: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
-        """World NED positions (on the ground) and yaws of n vehicles."""
+    def spawn_positions(self, n: int, spacing_m: float = 4.0, first_slot: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """World NED positions (on the ground) and yaws of n vehicles at spawn slots first_slot.. (a
+        second emulator flying the same world continues the first one's slots instead of landing on them)."""
         pos = np.zeros((n, 3))
         yaw = np.zeros(n)
         per_row = 10
-        for k in range(n):
+        for i in range(n):
+            k = first_slot + i
             if k < len(self.spawn):
-                pos[k] = [float(self.spawn[k]["north_m"]), float(self.spawn[k]["east_m"]), 0.0]
-                yaw[k] = math.radians(float(self.spawn[k].get("yaw_deg", 0.0)))
+                pos[i] = [float(self.spawn[k]["north_m"]), float(self.spawn[k]["east_m"]), 0.0]
+                yaw[i] = math.radians(float(self.spawn[k].get("yaw_deg", 0.0)))
             else:
-                pos[k] = [-(k // per_row) * spacing_m, (k % per_row) * spacing_m, 0.0]
+                pos[i] = [-(k // per_row) * spacing_m, (k % per_row) * spacing_m, 0.0]
         return pos, yaw
 
     def intruder_states(self, t_s: float) -> list[tuple[Intruder, np.ndarray, np.ndarray]]:

@@ -8,6 +8,10 @@
 Commands follow the MAVLink command protocol (COMMAND_ACK, MAV_RESULT_IN_PROGRESS, resend
 with an incremented confirmation); missions the mission protocol; parameters PX4's bytewise
 encoding. One vehicle failing never stalls the others in a group command.
+
+Several MAVLink networks (gcs.networks): `add_network(NetworkSpec.parse("b=udpin://0.0.0.0:14551,
+sysid_offset=100,allow=1-5"))`; every method here takes the vehicle id (offset + system id), and
+each link maps it to its own system id on the wire, so groups and missions may span networks.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .errors import CommandError, GcsError, MissionTransferError, UnknownVehicle
 from .links import LinkUrl, MavlinkLink
+from .networks import NetworkSpec, read_signing_key
 from .parameters import AUTOPILOT, Parameters
 from .px4 import mode_numbers
 from .state import FleetState, VehicleState
@@ -127,17 +132,42 @@ class GroundControl:
 
     # -- links -------------------------------------------------------------------------------------
     async def connect(self, url: str, name: str | None = None, signing_key: bytes | None = None,
-                      tlog_path: str | Path | None = None) -> MavlinkLink:
+                      tlog_path: str | Path | None = None, sysid_offset: int = 0,
+                      allowed: Iterable[int] | None = None, heartbeat_hz: float | None = None) -> MavlinkLink:
+        """Open a link. allowed: the system ids on it that may become vehicles (its own allow-list,
+        as vehicle ids offset + sysid; None: the ground station's allowed_vehicles)."""
         self._loop = asyncio.get_running_loop()
-        link = MavlinkLink(LinkUrl.parse(url), self._on_message, name=name or url, signing_key=signing_key)
+        name = name or url
+        if any(lk.name == name for lk in self.links):
+            raise GcsError(f"a link named {name!r} is already open")
+        link = MavlinkLink(LinkUrl.parse(url), self._on_message, name=name, signing_key=signing_key,
+                           sysid_offset=sysid_offset, heartbeat_hz=heartbeat_hz or self._heartbeat_hz)
         if tlog_path is not None:
             link.tlog = TlogWriter(tlog_path)
-            self._tlogs.append(link.tlog)
         await link.open()
+        if link.tlog is not None:
+            self._tlogs.append(link.tlog)
+        if allowed is not None:
+            self.trust.allow_on(link.name, (sysid_offset + s for s in allowed))
         self.links.append(link)
-        if not self._tasks:
-            self._tasks.append(asyncio.create_task(self._heartbeats()))
+        self._tasks.append(asyncio.create_task(self._heartbeats(link)))
         return link
+
+    async def add_network(self, spec: NetworkSpec, signing_key: bytes | None = None) -> MavlinkLink:
+        """One MAVLink network: its link, offset, allow-list, heartbeat and tlog; its signing key from
+        spec.signing_key_file, else `signing_key`. Check a set of specs with check_networks first."""
+        key = read_signing_key(spec) or signing_key
+        return await self.connect(spec.url, name=spec.name, signing_key=key, tlog_path=spec.tlog,
+                                  sysid_offset=spec.sysid_offset, allowed=spec.allowed,
+                                  heartbeat_hz=spec.heartbeat_hz)
+
+    def network_of(self, sysid: int) -> MavlinkLink | None:
+        """The link whose allow-list carries this vehicle id (None when no link has its own list)."""
+        for link in self.links:
+            ids = self.trust.allowed_by_link.get(link.name)
+            if ids is not None and sysid in ids:
+                return link
+        return None
 
     async def close(self) -> None:
         for t in self._tasks:
@@ -156,23 +186,24 @@ class GroundControl:
                 w.future.cancel()
         self._waiters.clear()
 
-    async def _heartbeats(self) -> None:
+    async def _heartbeats(self, link: MavlinkLink) -> None:
+        """The ground station's HEARTBEAT on one link at that network's rate (PX4's link-loss failsafe
+        watches it per link)."""
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3)
         while True:
-            for link in self.links:
-                link.send(0, hb)
-            for w in self._tlogs:
-                w.flush()
-            await asyncio.sleep(1.0 / self._heartbeat_hz)
+            link.send(0, hb)
+            if link.tlog is not None:
+                link.tlog.flush()
+            await asyncio.sleep(1.0 / link.heartbeat_hz)
 
     def _on_message(self, link: MavlinkLink, msg, addr) -> bool:
         """One parsed frame from a link; False if it was dropped (counted in self.trust.dropped):
         from a sender not believed for its system id, or with implausible values."""
         if self.trust.admit(link.name, addr, msg) is not None:
             return False
-        problem = self.state.handle(link.name, msg)
+        problem = self.state.handle(link.name, msg, link.sysid_offset)
         if problem is not None:
-            self.trust.drop(problem, msg)
+            self.trust.drop(problem, msg, link.name)
             return False
         if not self._waiters:
             return True
@@ -192,8 +223,11 @@ class GroundControl:
             for link in self.links:
                 if link.name == v.link:
                     return link
+        link = self.network_of(sysid)
+        if link is not None:
+            return link
         for link in self.links:
-            if link.knows(sysid):
+            if link.name not in self.trust.allowed_by_link and link.knows(sysid):
                 return link
         raise UnknownVehicle(sysid)
 

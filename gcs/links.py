@@ -12,6 +12,11 @@ give the packet loss. MAVLink 2 signing can be switched on per link.
 The link's handler decides whether a frame is believed (gcs.trust, gcs.state) and returns False
 when not: only believed frames count in the loss statistics and make their sender the address
 commands for that system go to.
+
+A link is one MAVLink network (gcs.networks): with a `sysid_offset` it maps ids at this boundary,
+so everything above it (trust, state, peers, statistics, waiters) sees vehicle ids. A received
+frame's source system becomes offset + sysid; a sent frame for vehicle id V goes out with
+target_system V - offset. The tlog records the frames as they were on the wire.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .errors import LinkError  # noqa: E402
+from .networks import DEFAULT_HEARTBEAT_HZ, network_sysid, vehicle_id  # noqa: E402
 from .signing import GCS_MAX_STREAMS, SigningError, new_parser, new_signing  # noqa: E402
 
 M = mavlink
@@ -112,7 +118,9 @@ class MavlinkLink:
     name: str = ""
     signing_key: bytes | None = None
     link_id: int = 0
-    peers: dict[int, tuple] = field(default_factory=dict)  # sysid -> address it was last heard from
+    sysid_offset: int = 0  # vehicle id = sysid_offset + system id on this link (gcs.networks)
+    heartbeat_hz: float = DEFAULT_HEARTBEAT_HZ
+    peers: dict[int, tuple] = field(default_factory=dict)  # vehicle id -> address it was last heard from
     stats: dict[tuple[int, int], SequenceStats] = field(default_factory=dict)
     bad_frames: int = 0
     bytes_in: int = 0
@@ -223,6 +231,8 @@ class MavlinkLink:
                 continue
             if self.tlog is not None:
                 self.tlog.write(msg.get_msgbuf())
+            if self.sysid_offset:  # from here on the frame names its vehicle by its service-wide id
+                msg._header.srcSystem = vehicle_id(self.sysid_offset, msg._header.srcSystem)
             try:
                 believed = self.on_message(self, msg, addr) is not False
             except Exception:
@@ -238,8 +248,20 @@ class MavlinkLink:
         return self.peers.get(sysid) or self.peers.get(0)
 
     def send(self, sysid: int, msg: M.MAVLink_message) -> bool:
-        """Send to the address system `sysid` was heard from (0: every known peer)."""
-        buf = msg.pack(self._encoder)
+        """Send to the address vehicle `sysid` was heard from (0: every known peer). A target_system
+        naming that vehicle goes out as its system id on this network."""
+        target = getattr(msg, "target_system", None)
+        if sysid != 0 and target == sysid and self.sysid_offset:
+            wire = network_sysid(self.sysid_offset, sysid)
+            if wire is None:
+                raise LinkError(f"vehicle {sysid} is not on network {self.name} (sysid_offset {self.sysid_offset})")
+            msg.target_system = wire
+            try:
+                buf = msg.pack(self._encoder)
+            finally:
+                msg.target_system = target  # the caller may resend the same message
+        else:
+            buf = msg.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
         if self.tlog is not None:
             self.tlog.write(buf)

@@ -105,8 +105,9 @@ class AdsbTrack:
 
 @dataclass
 class VehicleState:
-    sysid: int
-    link: str = ""
+    sysid: int  # the vehicle id: its network's sysid_offset + network_sysid (gcs.networks)
+    link: str = ""  # the network (link) it is heard on
+    network_sysid: int = 0  # its own MAVLink system id on that network
     last_heard_s: float = 0.0
     heartbeat_s: float = 0.0
     autopilot: int = 0
@@ -154,7 +155,8 @@ class VehicleState:
     def snapshot(self) -> dict:
         """Plain-data view for the API layer."""
         return {
-            "sysid": self.sysid, "link": self.link, "armed": self.armed, "mode": self.mode,
+            "sysid": self.sysid, "link": self.link, "network_sysid": self.network_sysid,
+            "armed": self.armed, "mode": self.mode,
             "in_air": self.in_air, "landed_state": int(self.landed_state),
             "position_ned_m": [float(x) for x in self.pos_ned_m],
             "velocity_ned_mps": [float(x) for x in self.vel_ned_mps],
@@ -182,8 +184,9 @@ class FleetState:
     def vehicle(self, sysid: int) -> VehicleState | None:
         return self.vehicles.get(sysid)
 
-    def handle(self, link_name: str, msg: M.MAVLink_message) -> str | None:
-        """Take one message in; the reason if its values were implausible (then nothing changed)."""
+    def handle(self, link_name: str, msg: M.MAVLink_message, sysid_offset: int = 0) -> str | None:
+        """Take one message in (its source system already the vehicle id; sysid_offset: its network's);
+        the reason if its values were implausible (then nothing changed)."""
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.type == M.MAV_TYPE_GCS:
@@ -206,7 +209,7 @@ class FleetState:
         if v is None:
             if kind != "HEARTBEAT":
                 return None  # a vehicle exists once it has sent a heartbeat (a plausible one)
-            v = VehicleState(sysid, link=link_name)
+            v = VehicleState(sysid, link=link_name, network_sysid=sysid - sysid_offset)
         now = self.clock()
         if kind == "HEARTBEAT" and self.adsb:
             self.expire_adsb(now)
@@ -218,6 +221,7 @@ class FleetState:
         self.vehicles.setdefault(sysid, v)
         v.last_heard_s = now
         v.link = link_name
+        v.network_sysid = sysid - sysid_offset
         for listener in list(self.listeners):
             listener(sysid, msg)
         for listener in list(self.component_listeners):

@@ -13,7 +13,12 @@ autopilot's HEARTBEAT arrives from the new one; this is logged and raised as an 
 therefore cannot take over a vehicle that is still talking; one that fell silent can be taken
 over unsigned, which is what signing is for.
 
-Every dropped frame is counted by (reason, message type); the counters feed /metrics.
+With several networks (gcs.networks) each link has its own allow-list of vehicle ids
+(`allow_on`), so a frame is admitted only for an id its own network may carry; links without
+one use the service-wide list. Ids reach this gate already mapped (offset + system id).
+
+Every dropped frame is counted by (reason, message type), and by (link, reason); the counters
+feed /metrics.
 """
 
 from __future__ import annotations
@@ -101,19 +106,25 @@ class SenderTrust:
                  rebind_silence_s: float = REBIND_SILENCE_S):
         self.clock = clock
         self.allowed = frozenset(VEHICLE_ID_RANGE) if allowed is None else frozenset(allowed)
+        self.allowed_by_link: dict[str, frozenset[int]] = {}  # a network's own vehicle ids
         self.rebind_silence_s = rebind_silence_s
         self.bindings: dict[int, Binding] = {}  # at most one per allowed id
         self.dropped: Counter[tuple[str, str]] = Counter()  # (reason, message type) -> frames
+        self.dropped_by_link: Counter[tuple[str, str]] = Counter()  # (link, reason) -> frames
         self.alert_listeners: list[Callable[[int, str, str], None]] = []  # (sysid, kind, message)
         self._alerted: dict[tuple[int, str], float] = {}
         self._window: tuple[float, int] = (-ALERT_REPEAT_S, 0)  # (start, alerts sent in it)
+
+    def allow_on(self, link: str, vehicle_ids: Iterable[int]) -> None:
+        """Frames on `link` are admitted only for these vehicle ids (a network's own allow-list)."""
+        self.allowed_by_link[link] = frozenset(vehicle_ids)
 
     # -- the gate ------------------------------------------------------------------------------
     def admit(self, link: str, addr: tuple, msg) -> str | None:
         """None if the frame may enter the fleet state, else the reason it is dropped (counted)."""
         reason = self._verdict(link, addr, msg)
         if reason is not None:
-            self.drop(reason, msg)
+            self.drop(reason, msg, link)
         return reason
 
     def _verdict(self, link: str, addr: tuple, msg) -> str | None:
@@ -123,10 +134,11 @@ class SenderTrust:
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         if kind == "HEARTBEAT" and msg.type == M.MAV_TYPE_GCS:
             return GROUND_STATION
-        if sysid not in self.allowed:
+        allowed = self.allowed_by_link.get(link, self.allowed)
+        if sysid not in allowed:
             self._alert(sysid, "mavlink_not_allowed",
                         f"system {sysid} sent {kind} from {_where(link, addr)} but is not an allowed vehicle"
-                        f" ({format_vehicle_ids(self.allowed)}); its frames are dropped")
+                        f" ({format_vehicle_ids(allowed)}); its frames are dropped")
             return NOT_ALLOWED
         now = self.clock()
         autopilot_heartbeat = kind == "HEARTBEAT" and compid == M.MAV_COMP_ID_AUTOPILOT1
@@ -161,8 +173,9 @@ class SenderTrust:
         return None if b is None else (b.link, b.addr)
 
     # -- counting and alerts -------------------------------------------------------------------
-    def drop(self, reason: str, msg) -> None:
+    def drop(self, reason: str, msg, link: str = "") -> None:
         self.dropped[(reason, message_kind(msg))] += 1
+        self.dropped_by_link[(link, reason)] += 1
 
     def dropped_by_reason(self) -> dict[str, int]:
         out: Counter[str] = Counter()
