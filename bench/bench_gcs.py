@@ -11,6 +11,11 @@ tick_ms_p99, overruns, setpoint_age_ms_p99, min_separation_m, ...}]}.
 field while an ADS-B intruder crosses the cluster, with --avoidance filter or mpc; its results
 add filter_active_ticks, solves_per_uav_s, fallbacks, plan_age_ms_p99 and emulator_crashes (CRASH
 lines in the emulator's log: its collision detector) to the grid scene's keys.
+
+--networks K (grid scene, bench/gcs_networks.py) runs K emulator processes of N vehicles each on K
+GCS ports, one MAVLink network each (sysid_offset k*N, so vehicle ids 1..K*N), all flown by one
+GCS: each network's vehicles fly their own grid formation through their own loop, concurrently.
+Each size reports every key above per network, plus totals.
 """
 
 from __future__ import annotations
@@ -40,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "over a cylinder field with an ADS-B intruder")
     p.add_argument("--avoidance", choices=("filter", "mpc"), default="filter",
                    help="the loop's avoidance (FormationPlan.avoidance)")
+    p.add_argument("--networks", type=int, default=1,
+                   help="K emulator processes of --vehicles each, on K GCS ports, as K MAVLink networks of one"
+                        " ground station (grid scene); reported per network and in total")
     p.add_argument("--json", action="store_true")
 
 
@@ -137,10 +145,22 @@ def run(args: argparse.Namespace) -> int:
         print("bench gcs: --scene crossing needs at least 2 vehicles (two formations)", file=sys.stderr)
         return 2
 
+    if not 1 <= args.networks <= 8:
+        print("bench gcs: --networks wants 1 to 8", file=sys.stderr)
+        return 2
+    if args.networks > 1 and args.scene != "grid":
+        print("bench gcs: --networks flies the grid scene only", file=sys.stderr)
+        return 2
+
     results = []
     for n in sizes:
         if not args.json:
-            print(f"flying {n} vehicles ...", file=sys.stderr, flush=True)
-        results.append(measure(n, args.seconds, args.rate, args.scene, args.avoidance))
+            print(f"flying {n} vehicles on {args.networks} network(s) ...", file=sys.stderr, flush=True)
+        if args.networks > 1:
+            from bench.gcs_networks import measure_networks
+
+            results.append(measure_networks(n, args.networks, args.seconds, args.rate, args.avoidance))
+        else:
+            results.append(measure(n, args.seconds, args.rate, args.scene, args.avoidance))
     print(json.dumps({"results": results}))
     return 0

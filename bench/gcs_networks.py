@@ -1,0 +1,147 @@
+"""`uavcluster bench gcs --networks K`: K emulator processes, K MAVLink networks, one ground station.
+
+Emulator k flies N vehicles with system ids 1..N, sends to its own GCS port and stands them on
+the spawn slots k*N.. (--spawn-slot-base), so the K fleets continue one grid instead of
+standing on each other. This process's GCS opens one network per emulator with sysid_offset
+k*N (vehicle ids 1..K*N), takes every vehicle off, then each network's vehicles fly their own
+grid formation (5 m spacing, 2 m/s north) through their own FormationFlight loop, all loops in
+this one event loop at once; network k's formation is placed south of network k-1's. Every key
+of the single-network grid scene is reported per network, with the link's received frames and
+loss, plus totals (sums of counts, the worst of the p99s and separations, the slowest loop).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from autopilot_sim.ports import api_port, free_port_plan
+from bench.api_stack import EmulatorProcess
+
+SPACING_M = 5.0
+COLUMNS = 10
+GAP_M = 10.0  # between two networks' formations
+
+
+def _disjoint_port_plans(n: int, k: int) -> list[tuple[int, int]]:
+    """k (api_port_base, gcs_port) plans whose ports do not overlap (each is free on its own)."""
+    plans: list[tuple[int, int]] = []
+    used: set[int] = set()
+    while len(plans) < k:
+        base, gcs = free_port_plan(n)
+        ports = {api_port(i, base) for i in range(n)} | {gcs}
+        if ports & used:
+            continue
+        used |= ports
+        plans.append((base, gcs))
+    return plans
+
+
+async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: float, avoidance: str) -> dict:
+    from gcs.cli import _takeoff
+    from gcs.control.consensus import Leader, Limits
+    from gcs.control.formation import Formation
+    from gcs.formation_flight import FormationFlight, FormationPlan
+    from gcs.frames import FleetFrame
+    from gcs.ground_control import GroundControl
+    from gcs.networks import NetworkSpec, check_networks
+
+    specs = [NetworkSpec(f"net{k}", f"udpin://127.0.0.1:{port}", sysid_offset=k * n, allowed=frozenset(range(1, n + 1)))
+             for k, port in enumerate(gcs_ports)]
+    check_networks(specs)
+    gcs = GroundControl()
+    try:
+        links = [await gcs.add_network(spec) for spec in specs]
+        everyone = sorted(specs[0].vehicle_ids().union(*(s.vehicle_ids() for s in specs[1:])))
+        await gcs.wait_for_vehicles(everyone, timeout_s=60.0 + 0.3 * len(everyone))
+        await _takeoff(gcs, everyone, 12.0, 1.0)
+        frame = FleetFrame.at_home_of(gcs.vehicle(everyone[0]))
+        groups = [sorted(spec.vehicle_ids()) for spec in specs]
+
+        def centroid(ids: list[int]) -> np.ndarray:
+            return np.array([frame.vehicle_origin(gcs.vehicle(s)) + gcs.vehicle(s).pos_ned_m for s in ids]).mean(axis=0)
+
+        first = centroid(groups[0])
+        rows = math.ceil(n / COLUMNS)
+        vel = np.array([2.0, 0.0, 0.0])
+        flights = []
+        for k, ids in enumerate(groups):
+            start = first - np.array([k * ((rows - 1) * SPACING_M + GAP_M + SPACING_M), 0.0, 0.0])
+            start[2] = -12.0
+            plan = FormationPlan(Formation.grid(n, SPACING_M, columns=min(n, COLUMNS)),
+                                 lambda t, s=start: Leader(s + vel * t, vel, 0.0),
+                                 limits=Limits(along_track_min_mps=None, speed_max_mps=5.0), rate_hz=rate_hz,
+                                 avoidance=avoidance)
+            flights.append(FormationFlight(gcs, ids, plan, frame))
+        stats = await asyncio.gather(*(f.run(seconds) for f in flights))
+        per_network = []
+        for spec, link, ids, flight, st in zip(specs, links, groups, flights, stats, strict=True):
+            pos, _, _ = flight.measured()
+            err = np.linalg.norm(pos - flight.controller.slots(flight.plan.reference(seconds)), axis=1)
+            streams = [link.stats[key] for key in link.stats if key[0] in set(ids)]
+            received = sum(x.received for x in streams)
+            lost = sum(x.lost for x in streams)
+            per_network.append({"network": spec.name, "sysid_offset": spec.sysid_offset,
+                                "vehicle_ids": f"{ids[0]}-{ids[-1]}", "vehicles": len(ids), **st.summary(),
+                                "final_formation_error_m": round(float(err.max()), 3),
+                                "mavlink_received": received,
+                                "mavlink_loss_fraction": round(lost / (received + lost), 4) if received else None})
+        for flight in flights:
+            await flight.disengage()
+        return {"per_network": per_network, "total": _totals(per_network, stats)}
+    finally:
+        await gcs.close()
+
+
+def _totals(per_network: list[dict], stats: list) -> dict:
+    def p99(samples: list[float]) -> float | None:
+        return round(float(np.percentile(samples, 99)), 3) if samples else None
+
+    def least(key: str) -> float | None:
+        values = [r[key] for r in per_network if r.get(key) is not None]
+        return min(values) if values else None
+
+    return {
+        "vehicles": sum(r["vehicles"] for r in per_network),
+        "ticks": sum(r["ticks"] for r in per_network),
+        "loop_hz_min": least("loop_hz"),
+        "overruns": sum(r["overruns"] for r in per_network),
+        "late_telemetry": sum(r["late_telemetry"] for r in per_network),
+        "tick_ms_p99": p99([x for s in stats for x in s.tick_ms]),
+        "setpoint_age_ms_p99": p99([x for s in stats for x in s.setpoint_age_ms]),
+        "min_separation_m": least("min_separation_m"),  # within each network's formation
+        "final_formation_error_m": max(r["final_formation_error_m"] for r in per_network),
+        "mavlink_received": sum(r["mavlink_received"] for r in per_network),
+    }
+
+
+def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: float, avoidance: str = "filter") -> dict:
+    """`networks` emulator processes of n vehicles each (logs in a temporary directory) and this GCS."""
+    seconds = 20.0 if seconds is None else seconds
+    with tempfile.TemporaryDirectory(prefix="bench-gcs-networks-") as tmp:
+        world = Path(tmp) / "open_field.json"
+        world.write_text(json.dumps({}))  # no obstacles, no intruders: the grid scene's world
+        sims = []
+        try:
+            for k, (base, gcs_port) in enumerate(_disjoint_port_plans(n, networks)):
+                sim = EmulatorProcess(n, 1.0, gcs_port, base, Path(tmp) / f"emulator{k}.log", world,
+                                      extra_args=["--spawn-slot-base", str(k * n)])
+                sim.start()
+                sims.append(sim)
+            t0 = time.monotonic()
+            fly = _fly_networks(n, [s.gcs_port for s in sims], seconds, rate_hz, avoidance)
+            result = asyncio.run(asyncio.wait_for(fly, seconds + 240 + 0.5 * n * networks))
+            wall_s = round(time.monotonic() - t0, 1)
+        finally:
+            for sim in sims:
+                sim.stop()
+        for row, sim in zip(result["per_network"], sims, strict=True):
+            row["emulator_crashes"] = sim.log().count("CRASH")
+    result["total"]["emulator_crashes"] = sum(r["emulator_crashes"] for r in result["per_network"])
+    return {"vehicles": n * networks, "networks": networks, "vehicles_per_network": n, "wall_s": wall_s, **result}
