@@ -160,3 +160,18 @@ def read_signing_key(spec: NetworkSpec) -> bytes | None:
     from .signing import load_or_create_key_file
 
     return load_or_create_key_file(Path(spec.signing_key_file))
+
+
+def networks_from_flags(connect: list[str] | None, networks: list[NetworkSpec] | None,
+                        allowed: Iterable[int]) -> list[NetworkSpec]:
+    """The service's networks from `serve` flags: [] without --network (each --connect URL is a link
+    of the one network, as before); with it, every --connect URL is a network of its own too
+    (link0, link1, ... at offset 0). A network without allow= takes `allowed` (--allow-vehicles).
+    Checked with check_networks (NetworkError)."""
+    if not networks:
+        return []
+    allowed = frozenset(allowed)
+    specs = [NetworkSpec(f"link{k}", url, 0, allowed) for k, url in enumerate(connect or [])]
+    specs += [spec.with_default_allowed(allowed) for spec in networks]
+    check_networks(specs)
+    return specs

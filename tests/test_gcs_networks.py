@@ -6,11 +6,13 @@ from __future__ import annotations
 import asyncio
 import socket
 
+import httpx
+import pymap3d
 import pytest
 from pymavlink.dialects.v20 import common as m
 
 from gcs.ground_control import GroundControl
-from gcs.networks import NetworkError, NetworkSpec, check_networks, network_sysid, vehicle_id
+from gcs.networks import NetworkError, NetworkSpec, check_networks, network_sysid, networks_from_flags, vehicle_id
 
 
 class FakeVehicle:
@@ -129,3 +131,77 @@ def test_networks_must_not_share_vehicle_ids_or_ports():
         check_networks([a, NetworkSpec.parse("b=udpin://0.0.0.0:14550,sysid_offset=200,allow=1-5")])
     with pytest.raises(NetworkError, match="two networks are named"):
         check_networks([a, NetworkSpec.parse("a=udpin://0.0.0.0:14551,sysid_offset=200,allow=1-5")])
+
+
+def test_serve_flags_make_connect_urls_networks_of_their_own_only_beside_network():
+    assert networks_from_flags(["udpin://0.0.0.0:14550"], None, {1, 2}) == []  # one network, as before
+    specs = networks_from_flags(["udpin://0.0.0.0:14550"], [NetworkSpec.parse("b=udpin://0.0.0.0:14551,sysid_offset=100")],
+                                {1, 2})
+    assert [(s.name, s.sysid_offset, sorted(s.vehicle_ids())) for s in specs] == [("link0", 0, [1, 2]),
+                                                                                  ("b", 100, [101, 102])]
+
+
+# -- end to end: two emulators, two networks, one service -----------------------------------------------
+
+@pytest.mark.sitl
+@pytest.mark.timeout(600)
+def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp_path):
+    """Two emulator processes of 5 vehicles each, both with system ids 1-5, on two GCS ports: the
+    service's networks link0 (--connect, offset 0) and b (offset 100) make them vehicles 1-5 and
+    101-105. A dust survey flown by vehicles of both networks finishes done, and one takeoff/land
+    command spanning both is obeyed by each vehicle."""
+    from .sitl import run_sim
+    from .stack import WORLD, Service, free_tcp_port, officer_token, wait_until, world_home
+
+    speedup = 4.0
+    db_url = f"sqlite:///{tmp_path / 'uavcluster.db'}"
+    token = officer_token(db_url, "alice", "commander")
+    common = ["--world", str(WORLD), "--param", f"COM_OF_LOSS_T={speedup:g}"]
+    with run_sim(tmp_path, 5, speedup, extra=common) as sim_a, \
+            run_sim(tmp_path, 5, speedup, extra=[*common, "--spawn-slot-base", "5"]) as sim_b:
+        service = Service(free_tcp_port(), db_url, sim_a.gcs_port, speedup, tmp_path / "service.log",
+                          ["--allow-vehicles", "1-5",
+                           "--network", f"b=udpin://127.0.0.1:{sim_b.gcs_port},sysid_offset=100,allow=1-5"])
+        try:
+            service.start(10, timeout_s=90.0)
+            c = httpx.Client(base_url=service.url + "/api/v1", headers={"Authorization": f"Bearer {token}"},
+                             timeout=30.0)
+            vehicles = {v["sysid"]: v for v in c.get("/vehicles").json()}
+            assert sorted(vehicles) == [1, 2, 3, 4, 5, 101, 102, 103, 104, 105]
+            assert (vehicles[1]["link"], vehicles[1]["network_sysid"]) == ("link0", 1)
+            assert (vehicles[101]["link"], vehicles[101]["network_sysid"]) == ("b", 1)
+
+            # One mission over both networks: vehicle 1 of each.
+            home = world_home()
+
+            def lonlat(north_m, east_m):
+                lat, lon, _ = pymap3d.ned2geodetic(north_m, east_m, 0.0, *home)
+                return [float(lon), float(lat)]
+
+            ring = [lonlat(n, e) for n, e in ((-90, 0), (-90, 60), (0, 60), (0, 0), (-90, 0))]
+            r = c.post("/missions", json={"type": "dust_monitoring", "vehicles": [1, 101], "altitude_m": 20,
+                                          "speed_mps": 10, "spacing_m": 20, "phase": "before",
+                                          "area": {"type": "Polygon", "coordinates": [ring]}})
+            assert r.status_code == 201, r.text
+            mission_id = r.json()["id"]
+            assert sorted(r.json()["vehicles"]) == [1, 101]
+            done = wait_until(lambda: (m := c.get(f"/missions/{mission_id}").json())["status"] in
+                              ("done", "failed", "aborted") and m, 240, 0.25, "the mission")
+            assert done["status"] == "done", done["message"]
+            assert done["samples"] > 0
+
+            # One group command over both networks: each vehicle climbs, then lands.
+            group = [3, 103]
+            r = c.post("/fleet/commands", json={"action": "takeoff", "vehicles": group, "altitude_m": 8})
+            assert r.status_code == 200, r.text
+            assert all(r.json()["outcomes"][str(s)]["ok"] for s in group), r.json()
+            wait_until(lambda: all(c.get(f"/vehicles/{s}").json()["relative_alt_m"] > 6 for s in group), 60, 0.2,
+                       "vehicles 3 and 103 airborne")
+            idle = (2, 4, 5, 102, 104, 105)
+            assert not any(c.get(f"/vehicles/{s}").json()["in_air"] for s in idle)  # nobody else moved
+            r = c.post("/fleet/commands", json={"action": "land", "vehicles": group})
+            assert all(o["ok"] for o in r.json()["outcomes"].values()), r.json()
+            wait_until(lambda: not any(c.get(f"/vehicles/{s}").json()["in_air"] for s in group), 90, 0.2,
+                       "vehicles 3 and 103 landed")
+        finally:
+            service.stop()
