@@ -2,8 +2,8 @@
 
 Pure state machines: they receive decoded messages and a `now_s` from an injected clock and
 return the messages to send, so tests can drive them without sockets. Mission service
-timings follow the MAVLink mission protocol: the vehicle re-requests an item after 0.5 s
-of silence and gives up after 5 retries.
+timings are PX4 main's (MavlinkMissionManager): the vehicle re-requests an item after 0.25 s
+of silence and abandons the transfer once its partner has sent nothing for 5 s.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from .params import INT32, SPECS, ParamStore
 from .vehicle import Vehicle
 
 M = mavlink
-RETRY_S = 0.5
-MAX_RETRIES = 5
+RETRY_S = 0.25  # PX4: MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT
+PROTOCOL_TIMEOUT_S = 5.0  # PX4: MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT, since the partner's last message
 MAX_ITEMS = 2000
 
 PARAM_TYPE = {INT32: M.MAV_PARAM_TYPE_INT32, "FLOAT": M.MAV_PARAM_TYPE_REAL32}
@@ -91,7 +91,7 @@ class _Upload:
     target: tuple[int, int]
     items: list[mi.MissionItem] = field(default_factory=list)
     last_tx_s: float = 0.0
-    retries: int = 0
+    last_rx_s: float = 0.0
 
 
 Reply = tuple[object, M.MAVLink_message]  # (peer to send to, message)
@@ -130,23 +130,26 @@ class MissionService:
             self.upload = None
             self.vehicle.set_mission([], mtype)
             return [self._ack(peer, target, M.MAV_MISSION_ACCEPTED, mtype)]
-        self.upload = _Upload(mtype, msg.count, peer, target)
+        self.upload = _Upload(mtype, msg.count, peer, target, last_rx_s=now_s)
         return [self._request(self.upload, now_s)]
 
     def on_item(self, msg, peer, target, now_s: float, is_int: bool) -> list[Reply]:
         up = self.upload
         mtype = getattr(msg, "mission_type", 0)
-        if up is None or mtype != up.mission_type:
+        if up is not None and mtype != up.mission_type:
+            return [self._ack(peer, target, M.MAV_MISSION_ERROR, mtype)]  # PX4: "Unexpected mission type"
+        if up is None:
             done = self._last_completed
-            if up is None and done is not None and done[0] == mtype and msg.seq == done[1] - 1:
+            if done is not None and done[0] == mtype and msg.seq == done[1] - 1:
                 # The last item again: our ACK was lost. Acknowledge again, as PX4 does.
                 return [self._ack(peer, target, done[2], mtype)]
-            return []
-        expected = len(up.items)
-        if msg.seq < expected:
-            return []  # a duplicate of something we have
-        if msg.seq > expected:
-            return [self._request(up, now_s)]
+            # Any other item with no transfer open (a stale copy of an earlier one, say): PX4 says so
+            # and answers an error.
+            self.vehicle._say(M.MAV_SEVERITY_CRITICAL, "IGN MISSION_ITEM: No transfer")
+            return [self._ack(peer, target, M.MAV_MISSION_ERROR, mtype)]
+        up.last_rx_s = now_s
+        if msg.seq != len(up.items):
+            return []  # PX4 takes the item it asked for only; its re-request timer gets the right one
         item = _item_from_message(msg, mtype)
         if is_int and item.frame in mi.LOCAL_FRAMES:
             # MISSION_ITEM_INT carries local x/y as metres * 1e4; keep metres.
@@ -165,7 +168,6 @@ class MissionService:
                                   item.param1, item.param2, item.param3, item.param4, _deg_e7(msg.x),
                                   _deg_e7(msg.y), item.z, mtype)
         up.items.append(item)
-        up.retries = 0
         if len(up.items) < up.count:
             return [self._request(up, now_s)]
         self.upload = None
@@ -202,12 +204,11 @@ class MissionService:
         return [self._ack(peer, target, M.MAV_MISSION_ACCEPTED, mtype)]
 
     def poll(self, now_s: float) -> list[Reply]:
-        """Re-request on silence; abandon the transfer after MAX_RETRIES."""
+        """Re-request on silence; abandon the transfer when the partner has been silent too long."""
         up = self.upload
         if up is None or now_s - up.last_tx_s < RETRY_S:
             return []
-        up.retries += 1
-        if up.retries > MAX_RETRIES:
+        if now_s - up.last_rx_s > PROTOCOL_TIMEOUT_S:
             self.upload = None
             return [self._ack(up.peer, up.target, M.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)]
         return [self._request(up, now_s)]

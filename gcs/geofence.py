@@ -2,44 +2,55 @@
 
 The fence is the autopilot's own guard against a fly-away: an inclusion polygon around
 everything the mission flies over (work paths, transits, the homes), widened by a margin, plus
-an altitude ceiling. A convex hull of the points grown by a regular octagon is convex, has few
-vertices (PX4 stores each as a mission item) and keeps every planned point at least `margin_m`
-inside it.
+an altitude ceiling. It is the smallest-area rectangle around those points, each side moved out
+by the margin: four vertices, because PX4 stores each vertex as an item of its own mission
+transfer (one request and answer each: on a lossy radio link every vertex costs time before the
+first setpoint), and a fly-away guard needs no tighter outline. The smallest rectangle has a side
+on the convex hull (rotating calipers), so only the hull's edge directions are tried.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from scipy.spatial import ConvexHull
-
-OCTAGON_SIDES = 8
-MAX_VERTICES = 60  # PX4 stores at most 64 fence items
+from scipy.spatial import ConvexHull, QhullError
 
 
 def fence_polygon(points_ne: np.ndarray, margin_m: float) -> np.ndarray:
-    """Counter-clockwise (north, east) vertices of a convex polygon containing every point with at
-    least margin_m to spare (the octagon's inscribed radius is margin_m)."""
+    """Counter-clockwise (north, east) vertices of a rectangle containing every point with exactly
+    margin_m to spare on each side."""
     pts = np.asarray(points_ne, dtype=float).reshape(-1, 2)
     if not len(pts) or not np.all(np.isfinite(pts)):
         raise ValueError("a fence needs at least one finite point")
     if margin_m <= 0:
         raise ValueError("the fence margin must be positive")
-    circumradius = margin_m / math.cos(math.pi / OCTAGON_SIDES)
-    angles = (np.arange(OCTAGON_SIDES) + 0.5) * 2 * math.pi / OCTAGON_SIDES
-    octagon = circumradius * np.column_stack([np.cos(angles), np.sin(angles)])
-    poly = _grown_hull(pts, octagon)
-    if len(poly) > MAX_VERTICES:  # a round outline has many corners: fence its bounding box instead
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        poly = _grown_hull(np.array([lo, [lo[0], hi[1]], hi, [hi[0], lo[1]]]), octagon)
-    return poly
+    best = None
+    for angle in _candidate_angles(pts):
+        axes = np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]])
+        uv = pts @ axes.T
+        lo, hi = uv.min(axis=0) - margin_m, uv.max(axis=0) + margin_m
+        area = float(np.prod(hi - lo))
+        if best is None or area < best[0] - 1e-9:
+            best = (area, axes, lo, hi)
+    _, axes, lo, hi = best
+    corners_uv = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    return corners_uv @ axes  # a rotation keeps the corners' counter-clockwise order
 
 
-def _grown_hull(pts: np.ndarray, octagon: np.ndarray) -> np.ndarray:
-    grown = (pts[:, None, :] + octagon[None, :, :]).reshape(-1, 2)
-    hull = ConvexHull(grown)
-    return grown[hull.vertices]  # scipy lists 2-D hull vertices counter-clockwise
+def _candidate_angles(pts: np.ndarray) -> np.ndarray:
+    """The directions of the convex hull's edges (folded into [0, pi/2): a rectangle's sides are
+    those directions and their normals); 0 when the points have no area (one point, a line)."""
+    centred = pts - pts.mean(axis=0)
+    try:
+        hull = pts[ConvexHull(pts).vertices] if len(pts) >= 3 else None
+    except QhullError:  # collinear or coincident points
+        hull = None
+    if hull is None:
+        if len(pts) < 2 or not np.any(centred):
+            return np.array([0.0])
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)  # the line's direction
+        return np.array([np.arctan2(vt[0, 1], vt[0, 0]) % (np.pi / 2)])
+    edges = np.roll(hull, -1, axis=0) - hull
+    return np.unique(np.round(np.arctan2(edges[:, 1], edges[:, 0]) % (np.pi / 2), 12))
 
 
 def signed_distance_m(polygon_ne: np.ndarray, point_ne: np.ndarray) -> float:

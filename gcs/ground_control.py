@@ -48,6 +48,11 @@ ARM_SETTLE_S = 10.0  # how long an arm refused "for now" is retried
 # than a radio link's round trip (0-100 ms of jitter each way here, PX4 SITL answers within a
 # frame); a late answer still completes the exchange, and resends are idempotent on PX4.
 EXCHANGE_TIMEOUT_S = 0.35
+# Each mission item asked for goes out twice: the autopilot takes the one it asked for and ignores a
+# copy (PX4 compares the sequence number; a copy of the last item after its ACK is acknowledged again),
+# so on a lossy link an item's round trip fails only when both copies are lost, and a transfer is one
+# request and answer per item, each waiting out PX4's 0.25 s re-request timer when it fails.
+ITEM_COPIES = 2
 EXCHANGE_ATTEMPTS = 15
 
 
@@ -481,7 +486,10 @@ class GroundControl:
                 retries = 0
                 last_seq = msg.seq
                 last = items[msg.seq].wire(msg.seq, sysid, mission_type)
-                self.send(sysid, last)
+                # Not the item before last: were its copy delayed past the last item's round trip, PX4
+                # would find it with no transfer open and answer an error and a critical STATUSTEXT.
+                for _ in range(1 if msg.seq == len(items) - 2 else ITEM_COPIES):
+                    self.send(sysid, last)
         finally:
             fut.cancel()
 

@@ -186,32 +186,26 @@ class MissionExecutor:
             out.append(ItemTarget(float(n), float(e), float(it.alt_m), float(hold)))
         return out
 
-    async def _upload_and_start(self, legs: list[VehicleLeg]) -> None:
-        """Every vehicle's mission is uploaded and accepted before any vehicle arms: a vehicle that
-        refuses its mission (or whose link gives up) fails the start with all of them on the ground."""
-        async def upload(leg: VehicleLeg) -> None:
-            first = self.resume_from.get(leg.sysid, 0)
-            if self.gcs.vehicle(leg.sysid).in_air:
-                # An airborne vehicle may be moving: one resumed after a restart flies its uploaded mission
-                # on (even with nothing recorded as reached yet). Stop it before planning from where it is,
-                # or it is metres further on (tens at a simulator's speed-up) by the time the new mission
-                # starts, outside the watchdog's first corridor.
-                await self.gcs.hold(leg.sysid)
-                await self._until_slow(leg.sysid)
-            here = self._position(leg.sysid)
-            items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
-            await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
-            self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
-            self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
-            await self._accepted_by_autopilot(leg.sysid, len(items))
+    async def _upload(self, leg: VehicleLeg) -> None:
+        first = self.resume_from.get(leg.sysid, 0)
+        if self.gcs.vehicle(leg.sysid).in_air:
+            # An airborne vehicle may be moving: one resumed after a restart flies its uploaded mission
+            # on (even with nothing recorded as reached yet). Stop it before planning from where it is,
+            # or it is metres further on (tens at a simulator's speed-up) by the time the new mission
+            # starts, outside the watchdog's first corridor.
+            await self.gcs.hold(leg.sysid)
+            await self._until_slow(leg.sysid)
+        here = self._position(leg.sysid)
+        items, self._item_to_wp[leg.sysid] = leg.build(self.frame, first_waypoint=first, start_ne=here[:2])
+        await self.gcs.upload_mission(leg.sysid, items, max_distance_m=self.setup.extent_m(leg.sysid))
+        self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
+        self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
+        await self._accepted_by_autopilot(leg.sysid, len(items))
 
-        async def start(leg: VehicleLeg) -> None:
-            if not self.gcs.vehicle(leg.sysid).armed:
-                await self.gcs.arm(leg.sysid)
-            await self.gcs.set_mode(leg.sysid, "MISSION")
-
-        await self._each(legs, upload, "could not start the mission")
-        await self._each(legs, start, "could not start the mission")
+    async def _start(self, leg: VehicleLeg) -> None:
+        if not self.gcs.vehicle(leg.sysid).armed:
+            await self.gcs.arm(leg.sysid)
+        await self.gcs.set_mode(leg.sysid, "MISSION")
 
     async def _until_slow(self, sysid: int, speed_mps: float = 0.5, timeout_s: float = 10.0) -> None:
         """Until the vehicle has nearly stopped (HOLD brakes it), at most timeout_s of vehicle time."""
@@ -359,17 +353,31 @@ class MissionExecutor:
             self.recorder.progress(done / max(total_wp, 1), {str(k): v for k, v in self.reached.items()})
         return outcome
 
-    async def _prepare(self) -> None:
+    def _build_fence(self) -> None:
         self.setup.build_fence({s: self._position(s) for s in self.plan.sysids})
         self.watchdog.fence_ne = self.setup.fence_ne
-        await self.setup.prepare(self.plan.legs, {"phase": self.phase, "period": self.period})
+
+    def _settings(self) -> dict[str, str | None]:
+        return {"phase": self.phase, "period": self.period}
 
     async def _fly_legs(self) -> RunOutcome:
-        await self._prepare()
-        self._log_stage("fences and parameters set")
+        """Each vehicle gets its fence and parameters, then its mission, on its own (a slow link holds
+        up only its own chain); every mission is uploaded and accepted before any vehicle arms, so a
+        vehicle that refuses its mission (or whose link gives up) fails the start with all of them on
+        the ground."""
+        self._build_fence()
         legs = [leg for leg in self.plan.legs if self.resume_from.get(leg.sysid, 0) < len(leg.waypoints_ne)]
-        await self._upload_and_start(legs)
-        self._log_stage("missions uploaded, vehicles armed and in Mission mode")
+        to_fly = {leg.sysid for leg in legs}
+
+        async def ready(leg: VehicleLeg) -> None:
+            await self.setup.prepare_vehicle(leg, self._settings())
+            if leg.sysid in to_fly:
+                await self._upload(leg)
+
+        await self._each(self.plan.legs, ready, "could not start the mission")
+        self._log_stage("fences, parameters and missions on every vehicle")
+        await self._each(legs, self._start, "could not start the mission")
+        self._log_stage("vehicles armed and in Mission mode")
         if self.on_flying:
             self.on_flying()
         outcome = await self._watch_legs(legs)
@@ -443,7 +451,8 @@ class MissionExecutor:
         extra = self.plan.extra
         alt = self.plan.legs[0].work_alt_m
         speed = self.plan.legs[0].speed_mps
-        await self._prepare()
+        self._build_fence()
+        await self.setup.prepare(self.plan.legs, self._settings())
         airborne = [s for s in ids if self.gcs.vehicle(s).in_air]
         grounded = [leg for leg in self.plan.legs if leg.sysid not in airborne]
         # Every vehicle armed before any takes off: one that refuses fails the start on the ground.

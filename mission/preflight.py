@@ -76,32 +76,33 @@ class VehicleSetup:
 
     async def prepare(self, legs: list[VehicleLeg], settings: dict[str, str | None]) -> None:
         """Fence, ceiling, RTL layers and payload settings on every vehicle, concurrently."""
+        await _all([self.prepare_vehicle(leg, settings) for leg in legs])
+
+    async def prepare_vehicle(self, leg: VehicleLeg, settings: dict[str, str | None]) -> None:
+        """Fence, ceiling, RTL layers and payload settings on one vehicle. The mission protocol is one
+        transfer at a time, the parameter protocol is not: the parameters go beside the fence
+        transfers, each its own exchange, so on a lossy link the slowest chain sets the time, not the
+        sum of every round trip."""
+        s = leg.sysid
+        await _all([self._fence(s), self._set_if_listed(s, "GF_MAX_VER_DIST", float(self.ceiling_m())),
+                    self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m)),
+                    self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m)),
+                    self._configure_payload(s, settings)])
+
+    async def _fence(self, s: int) -> None:
         lat, lon = self._fence_lat_lon()
         vertices = [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)]
-        ceiling = self.ceiling_m()
-
-        async def fence(s: int) -> None:
-            if s not in self.owner_fences:
-                self.owner_fences[s] = await self.gcs.download_mission(s, M.MAV_MISSION_TYPE_FENCE)
-            if not self.gcs.vehicle(s).in_air:
-                # PX4 re-checks the stored mission against every new fence: a last mission outside this
-                # mission's fence would be reported as a violation. On the ground it is of no use.
-                await self.gcs.clear_mission(s)
-            await self.gcs.upload_fence(s, vertices, max_distance_m=self.extent_m(s))
-            log.info("vehicle %d: mission fence of %d vertices uploaded (the vehicle had %d fence items)", s,
-                     len(vertices), len(self.owner_fences[s]))
-
-        async def one(leg: VehicleLeg) -> None:
-            # The mission protocol is one transfer at a time, the parameter protocol is not: the
-            # parameters go beside the fence transfers, each its own exchange, so on a lossy link
-            # the slowest chain sets the time, not the sum of every round trip.
-            s = leg.sysid
-            await _all([fence(s), self._set_if_listed(s, "GF_MAX_VER_DIST", float(ceiling)),
-                        self._set_if_listed(s, "RTL_RETURN_ALT", float(leg.transit_alt_m)),
-                        self._set_if_listed(s, "RTL_DESCEND_ALT", float(leg.transit_alt_m)),
-                        self._configure_payload(s, settings)])
-
-        await _all([one(leg) for leg in legs])
+        if s not in self.owner_fences:
+            self.owner_fences[s] = await self.gcs.download_mission(s, M.MAV_MISSION_TYPE_FENCE)
+        v = self.gcs.vehicle(s)
+        if not v.in_air and not (v.mission_total == 0 and v.mission_state == M.MISSION_STATE_NO_MISSION):
+            # PX4 re-checks the stored mission against every new fence: a last mission outside this
+            # mission's fence would be reported as a violation. On the ground it is of no use. (A
+            # vehicle that reports no mission has none to clear: one transfer fewer on a slow link.)
+            await self.gcs.clear_mission(s)
+        await self.gcs.upload_fence(s, vertices, max_distance_m=self.extent_m(s))
+        log.info("vehicle %d: mission fence of %d vertices uploaded (the vehicle had %d fence items)", s,
+                 len(vertices), len(self.owner_fences[s]))
 
     async def _set_if_listed(self, sysid: int, name: str, value: float | int, component: int = 1) -> bool:
         if not await self.gcs.params.has(sysid, name, component):
@@ -151,6 +152,12 @@ async def restore_vehicles(gcs: GroundControl, sysids: list[int], timeout_s: flo
             problems[s] = f"still flying or silent after {timeout_s:.0f} s: fence and parameters left in place"
             return
         failed = {}
+        try:
+            # The mission flown is of no use on the ground, and a vehicle with none starts the next one
+            # a transfer sooner (nothing to clear before its fence).
+            await gcs.clear_mission(s)
+        except GcsError as exc:
+            failed["mission"] = f"flown mission not cleared: {exc}"
         try:
             own = (owner_fences or {}).get(s)
             if own:

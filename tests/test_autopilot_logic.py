@@ -86,22 +86,29 @@ def _item_msg(seq, command=m.MAV_CMD_NAV_WAYPOINT, mission_type=0):
 
 
 def test_mission_service_requests_each_item_retries_and_gives_up():
+    """PX4 main's timings: a re-request after 0.25 s of silence, and the transfer abandoned once the
+    partner has sent nothing for 5 s (however many re-requests that took)."""
     fleet = Fleet(FleetConfig(vehicles=1))
     svc = MissionService(fleet.vehicles[0])
     clock = _Clock()
     out = svc.on_count(_count(2), "peer", (255, 190), clock())
     assert [(p, msg.get_type(), msg.seq) for p, msg in out] == [("peer", "MISSION_REQUEST_INT", 0)]
-    clock.t = 0.4
+    clock.t = 0.2
     assert svc.poll(clock()) == []
-    clock.t = 0.51
-    assert svc.poll(clock())[0][1].seq == 0  # re-requested after 0.5 s
+    clock.t = 0.26
+    assert svc.poll(clock())[0][1].seq == 0  # re-requested after 0.25 s
+    clock.t = 1.0
     out = svc.on_item(_item_msg(0), "peer", (255, 190), clock(), is_int=True)
     assert out[0][1].seq == 1
     assert svc.on_item(_item_msg(0), "peer", (255, 190), clock(), is_int=True) == []  # duplicate
-    for k in range(5):
-        clock.t += 0.51
-        assert svc.poll(clock())[0][1].get_type() == "MISSION_REQUEST_INT", k
-    clock.t += 0.51
+    re_requests = 0
+    while clock.t < 5.9:  # silent since t = 1.0: re-requests until 5 s have passed
+        clock.t += 0.26
+        out = svc.poll(clock())
+        assert out and out[0][1].get_type() == "MISSION_REQUEST_INT", clock.t
+        re_requests += 1
+    assert re_requests >= 18
+    clock.t += 0.26  # past 6.0 s
     ack = svc.poll(clock())[0][1]
     assert ack.get_type() == "MISSION_ACK" and ack.type == m.MAV_MISSION_OPERATION_CANCELLED
     assert fleet.vehicles[0].mission_items == []  # nothing half-stored
@@ -122,7 +129,10 @@ def test_mission_service_stores_a_complete_upload_and_serves_it_back():
     # Our ACK got lost and the GCS sends the last item again: acknowledge again, store nothing new.
     again = svc.on_item(_item_msg(2), "peer", (255, 190), 0.0, is_int=True)
     assert again[0][1].get_type() == "MISSION_ACK" and again[0][1].type == m.MAV_MISSION_ACCEPTED
-    assert svc.on_item(_item_msg(1), "peer", (255, 190), 0.0, is_int=True) == []
+    # Any other item with no transfer open is answered as PX4 does: an error, and a critical text.
+    stale = svc.on_item(_item_msg(1), "peer", (255, 190), 0.0, is_int=True)
+    assert [(msg.get_type(), msg.type) for _p, msg in stale] == [("MISSION_ACK", m.MAV_MISSION_ERROR)]
+    assert any("IGN MISSION_ITEM: No transfer" in str(ev[2]) for ev in v.events if ev[0] == "statustext")
     bad = m.MAVLink_mission_request_int_message(1, 1, 9, 0)
     assert svc.on_request(bad, "peer", (255, 190), is_int=True)[0][1].type == m.MAV_MISSION_INVALID_SEQUENCE
 

@@ -39,26 +39,42 @@ def test_items_at_null_island_without_a_position_or_too_far_are_refused_with_the
         check_items(1, [fence_vertex], *HOME, None)
 
 
-@settings(max_examples=60)
-@given(pts=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=1, max_size=6),
+@settings(max_examples=80)
+@given(pts=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=1, max_size=12),
        margin=st.floats(1.0, 50.0))
 def test_the_fence_keeps_every_planned_point_at_least_its_margin_inside(pts, margin):
+    """Four vertices (PX4 uploads each as an item of its own), every point at least the margin inside,
+    every side exactly the margin from some point (no side needlessly far out), and no larger than
+    the north-east-aligned box around the points."""
     poly = fence_polygon(np.array(pts), margin)
-    assert len(poly) >= 3
+    assert poly.shape == (4, 2)
     for p in pts:
         assert signed_distance_m(poly, np.array(p)) >= margin - 1e-6
-    # and it is not needlessly large: the farthest vertex is within margin/cos(22.5°) of some point
-    # (6 points make at most 48 corners, so this is never the bounding-box fallback)
-    far = max(min(math.dist(v, p) for p in pts) for v in poly)
-    assert far <= margin / math.cos(math.pi / 8) + 1e-6
+    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+        side = (b - a) / np.linalg.norm(b - a)
+        gap = min(abs(side[0] * (p[1] - a[1]) - side[1] * (p[0] - a[0])) for p in pts)
+        assert gap == pytest.approx(margin, abs=1e-6)
+    edges = np.roll(poly, -1, axis=0) - poly
+    area = np.linalg.norm(edges[0]) * np.linalg.norm(edges[1])
+    span = np.ptp(np.array(pts), axis=0) + 2 * margin
+    assert area <= span[0] * span[1] + 1e-6
+    assert edges[0][0] * edges[1][1] - edges[0][1] * edges[1][0] > 0  # counter-clockwise
 
 
-def test_a_round_outline_still_fits_px4s_64_fence_items():
+def test_a_round_outline_gets_a_four_vertex_fence():
     angles = np.linspace(0, 2 * math.pi, 400, endpoint=False)
     circle = 300.0 * np.column_stack([np.cos(angles), np.sin(angles)])
     poly = fence_polygon(circle, 30.0)
-    assert 3 <= len(poly) <= 60
+    assert len(poly) == 4
     assert all(signed_distance_m(poly, p) >= 30.0 - 1e-6 for p in circle)
+
+
+def test_a_diagonal_strip_is_fenced_along_its_own_direction():
+    strip = np.array([[0.0, 0.0], [300.0, 300.0], [310.0, 290.0], [10.0, -10.0]])  # 424 m x 14 m, at 45 degrees
+    poly = fence_polygon(strip, 10.0)
+    edges = np.roll(poly, -1, axis=0) - poly
+    area = np.linalg.norm(edges[0]) * np.linalg.norm(edges[1])
+    assert area == pytest.approx((math.hypot(300, 300) + 20) * (math.hypot(10, 10) + 20), rel=1e-9)
 
 
 def test_signed_distance_and_containment_of_a_square():

@@ -254,12 +254,12 @@ def test_mission_upload_retries_after_silence(gcs_and_sim):
     again = _recv_kernel_stamped(gcs, "MISSION_REQUEST_INT", 10)
     assert first is not None and again is not None, "no re-request after silence"
     assert first[0].seq == again[0].seq == 0
-    # The emulator re-requests after 0.5 s of silence on its monotonic clock (exact timing of the
+    # The emulator re-requests after 0.25 s of silence (PX4 main) on its monotonic clock (exact timing of the
     # state machine: test_autopilot_logic). Its retry poll runs after each frame, so a stall of the
     # sim can only delay the re-request; arrival stamps are immune to stalls of this process.
     # Hence a tight lower bound (not an early duplicate) and room on the upper side only.
     waited = again[1] - first[1]
-    assert 0.45 <= waited <= 2.5, waited
+    assert 0.22 <= waited <= 2.5, waited
 
 
 def test_message_interval_changes_the_rate(gcs_and_sim):
