@@ -149,11 +149,17 @@ class GroundControl:
                            sysid_offset=sysid_offset, heartbeat_hz=heartbeat_hz or self._heartbeat_hz)
         if tlog_path is not None:
             link.tlog = TlogWriter(tlog_path)
-        await link.open()
+        if allowed is not None:  # before the first datagram can arrive
+            self.trust.allow_on(link.name, (sysid_offset + s for s in allowed))
+        try:
+            await link.open()
+        except BaseException:
+            self.trust.allowed_by_link.pop(link.name, None)
+            if link.tlog is not None:
+                link.tlog.close()
+            raise
         if link.tlog is not None:
             self._tlogs.append(link.tlog)
-        if allowed is not None:
-            self.trust.allow_on(link.name, (sysid_offset + s for s in allowed))
         self.links.append(link)
         self._tasks.append(asyncio.create_task(self._heartbeats(link)))
         return link
