@@ -10,8 +10,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-VehicleSelection = Annotated[int, Field(ge=1, le=250)] | Annotated[list[Annotated[int, Field(ge=1, le=250)]],
-                                                                    Field(max_length=250)]
+from gcs.networks import MAX_VEHICLE_ID
+
+# A count, or a list of vehicle ids: with several MAVLink networks (gcs.networks) an id is the
+# network's sysid_offset + the vehicle's system id, so ids go past MAVLink's 255.
+MAX_MISSION_VEHICLES = 1000
+VehicleId = Annotated[int, Field(ge=1, le=MAX_VEHICLE_ID)]
+VehicleSelection = (Annotated[int, Field(ge=1, le=MAX_MISSION_VEHICLES)]
+                    | Annotated[list[VehicleId], Field(max_length=MAX_MISSION_VEHICLES)])
 
 
 def _type_required(schema: dict[str, Any]) -> None:

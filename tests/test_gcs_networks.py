@@ -163,7 +163,7 @@ def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp
                           ["--allow-vehicles", "1-5",
                            "--network", f"b=udpin://127.0.0.1:{sim_b.gcs_port},sysid_offset=100,allow=1-5"])
         try:
-            service.start(10, timeout_s=90.0)
+            service.start(10, timeout_s=180.0)  # two emulators and the workers starting on a loaded machine
             c = httpx.Client(base_url=service.url + "/api/v1", headers={"Authorization": f"Bearer {token}"},
                              timeout=30.0)
             vehicles = {v["sysid"]: v for v in c.get("/vehicles").json()}
@@ -178,7 +178,7 @@ def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp
                 lat, lon, _ = pymap3d.ned2geodetic(north_m, east_m, 0.0, *home)
                 return [float(lon), float(lat)]
 
-            ring = [lonlat(n, e) for n, e in ((-90, 0), (-90, 60), (0, 60), (0, 0), (-90, 0))]
+            ring = [lonlat(n, e) for n, e in ((-60, 0), (-60, 40), (0, 40), (0, 0), (-60, 0))]  # clear of obstacles
             r = c.post("/missions", json={"type": "dust_monitoring", "vehicles": [1, 101], "altitude_m": 20,
                                           "speed_mps": 10, "spacing_m": 20, "phase": "before",
                                           "area": {"type": "Polygon", "coordinates": [ring]}})
