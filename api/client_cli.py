@@ -14,12 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-TERMINAL = ("done", "failed", "aborted", "interrupted")
+from .settings import UavClusterSettings
+from .status import TERMINAL, MissionStatus
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--url", default=os.environ.get("UAVCLUSTER_URL", "http://127.0.0.1:8000"))
-    p.add_argument("--token", default=os.environ.get("UAVCLUSTER_TOKEN") or os.environ.get("TOKEN"),
+    config = UavClusterSettings()  # UAVCLUSTER_URL, UAVCLUSTER_TOKEN
+    p.add_argument("--url", default=config.url, help="the service (default $UAVCLUSTER_URL or http://127.0.0.1:8000)")
+    p.add_argument("--token", default=config.token or os.environ.get("TOKEN"),
                    help="bearer token (default: $UAVCLUSTER_TOKEN or $TOKEN)")
     sub = p.add_subparsers(dest="mission_action", required=True)
     create = sub.add_parser("create", help="submit a mission from a JSON file")
@@ -94,11 +96,11 @@ def run(args: argparse.Namespace) -> int:
             if args.wait:
                 m = _watch(client, m["id"], sys.stderr)
             print(json.dumps(m) if args.json else _mission_line(m))
-            return 0 if m["status"] in ("done", "queued", "planning", "flying") else 1
+            return 0 if m["status"] not in TERMINAL or m["status"] == MissionStatus.DONE else 1
         if args.mission_action == "watch":
             m = _watch(client, args.id, sys.stderr)
             print(json.dumps(m))
-            return 0 if m["status"] == "done" else 1
+            return 0 if m["status"] == MissionStatus.DONE else 1
         if args.mission_action in ("summary", "compare", "watershed"):
             path = {"summary": lambda: f"/missions/{args.id}/result",
                     "compare": lambda: f"/dust/comparison?before={args.before}&after={args.after}",

@@ -23,6 +23,7 @@ from sqlalchemy import (
     JSON,
     Boolean,
     DateTime,
+    Enum,
     Float,
     ForeignKey,
     Integer,
@@ -36,6 +37,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
+
+from .status import MissionStatus
 
 DEFAULT_DB_URL = "sqlite:///uavcluster.db"
 
@@ -65,8 +68,10 @@ class Mission(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(24))  # patrol | dust_monitoring | water_sampling
     owner: Mapped[str] = mapped_column(String(80))
-    # queued, planning, flying, evaluating, done, aborted, failed, interrupted
-    status: Mapped[str] = mapped_column(String(16), index=True)
+    # stored as the enumeration's value in a VARCHAR(16), as before it was one (no migration)
+    status: Mapped[MissionStatus] = mapped_column(
+        Enum(MissionStatus, native_enum=False, length=16, create_constraint=False,
+             values_callable=lambda e: [m.value for m in e]), index=True)
     progress: Mapped[float] = mapped_column(Float, default=0.0)  # 0..1
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)  # the request as validated
     plan: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

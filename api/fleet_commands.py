@@ -24,6 +24,7 @@ from mission import geo
 from mission.errors import MissionValidationError
 
 from .auth import Principal
+from .errors import NotFound, Rejected
 
 if TYPE_CHECKING:
     from .service import Service
@@ -31,32 +32,39 @@ if TYPE_CHECKING:
 log = logging.getLogger("api")
 
 
-async def fleet_command(svc: Service, action: str, sysids: Iterable[int], who: Principal, **params
-                        ) -> dict[int, dict]:
-    from .service import ServiceError
+class FleetCommands:
+    """The officer's group commands; `formations` holds the ad-hoc flights (their vehicles are busy)."""
 
-    ids = list(dict.fromkeys(int(s) for s in sysids))
-    known = {v.sysid for v in svc.gcs.vehicles()}
-    unknown = [s for s in ids if s not in known]
-    if unknown:
-        raise ServiceError(404, f"unknown vehicle {', '.join(map(str, unknown))} "
-                                f"(known: {', '.join(map(str, sorted(known))) or 'none'})")
-    try:
-        if action == "formation":
-            outcomes = await start_formation(svc, ids, **params)
-        elif action == "goto":
-            outcomes = await goto_group(svc, ids, **params)
-    except MissionValidationError as exc:
-        svc.audit(who, f"fleet.{action}", ",".join(map(str, ids)), params, f"refused: {exc}")
-        raise ServiceError(422, str(exc)) from exc
-    if action not in ("formation", "goto"):
-        kwargs = {"alt_m": params["altitude_m"]} if action == "takeoff" and params.get("altitude_m") else {}
-        raw = await svc.gcs.group(ids, "arm_takeoff" if action == "takeoff" else action, **kwargs)
-        outcomes = {s: {"ok": o.ok, "error": o.error or None} for s, o in raw.items()}
-    summary = ", ".join(f"{s}:{'ok' if o['ok'] else o['error']}" for s, o in outcomes.items())
-    svc.audit(who, f"fleet.{action}", ",".join(map(str, ids)), params, summary)
-    svc.metrics.commands.labels(action).inc()
-    return outcomes
+    def __init__(self, svc: Service):
+        self.svc = svc
+        self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
+
+    async def command(self, action: str, sysids: Iterable[int], who: Principal, **params) -> dict[int, dict]:
+        """Each vehicle's outcome {ok, error}; NotFound for an unknown vehicle, Rejected for a
+        formation or goto that would leave the fence or the range limit."""
+        svc = self.svc
+        ids = list(dict.fromkeys(int(s) for s in sysids))
+        known = {v.sysid for v in svc.gcs.vehicles()}
+        unknown = [s for s in ids if s not in known]
+        if unknown:
+            raise NotFound(f"unknown vehicle {', '.join(map(str, unknown))} "
+                           f"(known: {', '.join(map(str, sorted(known))) or 'none'})")
+        try:
+            if action == "formation":
+                outcomes = await start_formation(svc, ids, **params)
+            elif action == "goto":
+                outcomes = await goto_group(svc, ids, **params)
+        except MissionValidationError as exc:
+            svc.audit.record(who, f"fleet.{action}", ",".join(map(str, ids)), params, f"refused: {exc}")
+            raise Rejected(str(exc)) from exc
+        if action not in ("formation", "goto"):
+            kwargs = {"alt_m": params["altitude_m"]} if action == "takeoff" and params.get("altitude_m") else {}
+            raw = await svc.gcs.group(ids, "arm_takeoff" if action == "takeoff" else action, **kwargs)
+            outcomes = {s: {"ok": o.ok, "error": o.error or None} for s, o in raw.items()}
+        summary = ", ".join(f"{s}:{'ok' if o['ok'] else o['error']}" for s, o in outcomes.items())
+        svc.audit.record(who, f"fleet.{action}", ",".join(map(str, ids)), params, summary)
+        svc.metrics.commands.labels(action).inc()
+        return outcomes
 
 
 async def start_formation(svc: Service, ids: list[int], shape: str = "wedge", spacing_m: float = 8.0,
@@ -98,11 +106,11 @@ async def start_formation(svc: Service, ids: list[int], shape: str = "wedge", sp
             log.warning("formation %s failed: %s", ids, exc)
         finally:
             for s in ids:
-                svc.formations.pop(s, None)
+                svc.fleet.formations.pop(s, None)
 
     task = asyncio.create_task(fly())
     for s in ids:
-        svc.formations[s] = task
+        svc.fleet.formations[s] = task
     return {s: {"ok": True, "error": None} for s in ids}
 
 

@@ -1,5 +1,5 @@
 """The read side of the service: what the API answers about missions (their state, results,
-artefacts and plans, dust comparisons, watershed evaluations) and the audit log. Nothing here
+artefacts and plans, dust comparisons, watershed evaluations). Nothing here
 changes a mission; the evaluation of a comparison runs in the service's worker (off_loop)."""
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ from mission.errors import MissionError
 from mission.evaluate import Evaluation, evaluate_mission, evaluate_watershed_samples
 from mission.plan import MissionPlan
 
-from .db import Artifact, AuditEntry, Mission, MissionResult, Sample
-from .errors import ServiceError
+from .db import Artifact, Mission, MissionResult, Sample
+from .errors import Conflict, NotFound, Rejected
 from .records import mission_json
+from .status import MissionStatus
 
 
 class MissionReads:
@@ -44,8 +45,8 @@ class MissionReads:
         with self.sessions() as s:
             r = s.get(MissionResult, mission_id)
             if r is None:
-                raise ServiceError(409 if m["status"] != "done" else 404,
-                                   f"mission {mission_id} has no result yet (status {m['status']})")
+                error = Conflict if m["status"] != MissionStatus.DONE else NotFound
+                raise error(f"mission {mission_id} has no result yet (status {m['status']})")
             return {"mission": m, **r.result}
 
     def artifact(self, mission_id: int, name: str) -> tuple[str, bytes]:
@@ -53,8 +54,8 @@ class MissionReads:
         with self.sessions() as s:
             a = s.get(Artifact, (mission_id, name))
             if a is None:
-                raise ServiceError(409 if m["status"] != "done" else 404,
-                                   f"mission {mission_id} has no {name} (status {m['status']})")
+                error = Conflict if m["status"] != MissionStatus.DONE else NotFound
+                raise error(f"mission {mission_id} has no {name} (status {m['status']})")
             return a.media_type, a.data
 
     def plan(self, mission_id: int) -> MissionPlan:
@@ -67,33 +68,27 @@ class MissionReads:
             for mid, phase in ((before_id, "before"), (after_id, "after")):
                 m = mission_or_404(s, mid)
                 if m.kind != "dust_monitoring" or m.spec.get("phase") != phase:
-                    raise ServiceError(422, f"mission {mid} is not a '{phase}' dust survey")
-                if m.status != "done":
-                    raise ServiceError(409, f"mission {mid} is {m.status}, not done")
+                    raise Rejected(f"mission {mid} is not a '{phase}' dust survey")
+                if m.status != MissionStatus.DONE:
+                    raise Conflict(f"mission {mid} is {m.status}, not done")
             after = s.get(Mission, after_id)
             before = dust_survey_of(s, before_id)
             args = (MissionPlan.from_dict(after.plan), dict(after.spec), sample_arrays(s, after_id), before)
         try:
             return await self._off_loop(evaluate_mission, *args)
         except MissionError as exc:
-            raise ServiceError(422, str(exc)) from exc
+            raise Rejected(str(exc)) from exc
 
     def watershed(self, name: str) -> dict:
         with self.sessions() as s:
             missions = [m for m in s.scalars(select(Mission).where(Mission.kind == "water_sampling",
-                                                                   Mission.status == "done")).all()
+                                                                   Mission.status == MissionStatus.DONE)).all()
                         if m.spec.get("watershed") == name]
             if not missions:
-                raise ServiceError(404, f"no finished water-sampling mission for watershed {name!r}")
+                raise NotFound(f"no finished water-sampling mission for watershed {name!r}")
             per_mission = [(m.id, m.spec.get("period", "normal"), m.spec.get("waterbody", "river"),
                             sample_arrays(s, m.id)) for m in missions]
         return evaluate_watershed_samples(name, per_mission)
-
-    def audit_log(self, limit: int) -> list[dict]:
-        with self.sessions() as s:
-            rows = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)).all()
-            return [{"at": r.at.isoformat(), "officer": r.officer, "action": r.action, "target": r.target,
-                     "detail": r.detail, "outcome": r.outcome} for r in rows]
 
 
 def dust_survey_of(s: Session, mission_id: int) -> tuple[dict, MissionPlan, dict] | None:
@@ -121,5 +116,5 @@ def sample_arrays(s: Session, mission_id: int) -> dict[str, np.ndarray]:
 def mission_or_404(s: Session, mission_id: int) -> Mission:
     m = s.get(Mission, mission_id)
     if m is None:
-        raise ServiceError(404, f"no mission {mission_id}")
+        raise NotFound(f"no mission {mission_id}")
     return m

@@ -54,7 +54,6 @@ class DbJournal:
 
 
 GEOMETRY_FIELDS = ("area", "route", "sites")
-MISSION_STATUSES = ("queued", "planning", "flying", "evaluating", "done", "aborted", "failed", "interrupted")
 
 
 def mission_json(m: Mission, sample_count: int | None, brief: bool = False) -> dict:

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
-from .body_limit import DEFAULT_MAX_BODY_BYTES
-from .db import DEFAULT_DB_URL
+from .settings import UavClusterSettings, parse_origin, parse_vehicle_ids
 
-DEFAULT_PORT = 8000
+DEFAULT_PORT = UavClusterSettings.model_fields["port"].default
 # Without --allow-vehicles, `serve` admits the cluster `make run` and the compose file start (ids
 # 1-5), never whatever ids datagrams claim; `up` admits exactly the fleet it launches.
 DEFAULT_ALLOWED_VEHICLES = "1-5"
@@ -26,30 +26,42 @@ DEFAULT_ALLOWED_VEHICLES = "1-5"
 
 def _origin(text: str) -> tuple[float, float, float]:
     try:
-        lat, lon, alt = (float(x) for x in text.split(","))
+        return parse_origin(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError("expected LAT,LON,ALT") from exc
-    return lat, lon, alt
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def _vehicle_ids(text: str) -> frozenset[int]:
-    from gcs.trust import parse_vehicle_ids
-
     try:
         return parse_vehicle_ids(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _network(text: str):
+    from gcs.networks import NetworkError, NetworkSpec
+
+    try:
+        return NetworkSpec.parse(text)
+    except NetworkError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT)
-    p.add_argument("--db", default=os.environ.get("UAVCLUSTER_DB", DEFAULT_DB_URL),
+    # Every default is None: a flag left out is taken from UAVCLUSTER_<NAME> or UavClusterSettings'
+    # default (UavClusterSettings.from_args), so the three sources are merged in one place.
+    p.add_argument("--host", default=None, help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help=f"(default {DEFAULT_PORT})")
+    p.add_argument("--db", default=None,
                    help="SQLAlchemy URL (default sqlite:///uavcluster.db; postgresql+psycopg://... works too)")
     p.add_argument("--connect", action="append", default=None, metavar="URL",
                    help="MAVLink link(s) to the vehicles (default udpin://0.0.0.0:14550)")
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="vehicle seconds per wall second (match the emulator's --speedup)")
+    p.add_argument("--network", action="append", type=_network, default=None,
+                   metavar="NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]",
+                   help="a MAVLink network of its own (repeatable): its vehicles' ids are sysid_offset + their system"
+                        " ids; beside it each --connect URL is a network too (offset 0)")
+    p.add_argument("--time-scale", type=float, default=None,
+                   help="vehicle seconds per wall second (match the emulator's --speedup; default 1)")
     p.add_argument("--origin", type=_origin, default=None,
                    help="fleet frame origin LAT,LON,ALT (default: home of the lowest vehicle id)")
     p.add_argument("--map", default=None, metavar="GEOJSON",
@@ -64,11 +76,15 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="system ids that may become vehicles, e.g. 1-250 or 1,2,5-8 (serve: "
                         f"{DEFAULT_ALLOWED_VEHICLES}; up: 1..--vehicles); a frame from any other id is dropped "
                         "and raises an alert")
-    p.add_argument("--max-range-m", type=float, default=3000.0,
+    p.add_argument("--max-range-m", type=float, default=None,
                    help="no mission or fleet command flies farther than this from a vehicle's home (default 3000)")
-    p.add_argument("--max-body-bytes", type=int, default=DEFAULT_MAX_BODY_BYTES,
+    p.add_argument("--max-body-bytes", type=int, default=None,
                    help="request bodies above this get a 413 before they are parsed (default 1 MiB)")
-    p.add_argument("--log-level", default="warning")
+    p.add_argument("--cors-origin", action="append", default=None, metavar="ORIGIN",
+                   help="a browser origin allowed to call the API (repeat for more; default: none, CORS off)")
+    p.add_argument("--metrics-token", default=None, metavar="TOKEN",
+                   help="a scrape token that also opens /metrics (for Prometheus' bearer_token), besides officers'")
+    p.add_argument("--log-level", default=None, help="(default warning)")
 
 
 def add_up_arguments(p: argparse.ArgumentParser) -> None:
@@ -77,6 +93,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", default="demo")
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--gcs-port", type=int, default=14550)
+    p.add_argument("--networks", type=int, default=1,
+                   help="K emulator processes of --vehicles each, emulator k on GCS port --gcs-port+k as network "
+                        "net<k> (sysid_offset k*100 per started hundred of --vehicles; default 1: one emulator)")
     p.add_argument("--officer", default="commander", help="name of the officer whose token is printed")
     p.add_argument("--battery-mah", type=float, default=10000.0,
                    help="battery capacity of the simulated quadrotors (BAT1_CAPACITY; 10 Ah flies ~30 min)")
@@ -91,34 +110,42 @@ def add_officer_arguments(p: argparse.ArgumentParser) -> None:
     revoke.add_argument("name")
     sub.add_parser("list", help="list officers")
     for q in (add, revoke, sub.choices["list"]):
-        q.add_argument("--db", default=os.environ.get("UAVCLUSTER_DB", DEFAULT_DB_URL))
+        q.add_argument("--db", default=None, help="SQLAlchemy URL (default $UAVCLUSTER_DB or sqlite:///uavcluster.db)")
 
 
 def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
+    """The service's settings from the flags (over UAVCLUSTER_* and the defaults): the map and the
+    fence read and checked, so a bad one stops the service at start, not at the first mission."""
     import json
 
     from mission.planner import MissionLimits
 
     from .service import ServiceSettings
 
-    if args.map and args.map.startswith("world:"):  # the obstacles of one of the emulator's bundled worlds
-        obstacle_map = world_obstacle_map(args.map.removeprefix("world:"))
-    elif args.map:
-        obstacle_map = json.loads(Path(args.map).read_text())
-    fence = json.loads(Path(args.geofence).read_text()) if args.geofence else None
+    config = UavClusterSettings.from_args(args)
+    if config.map and config.map.startswith("world:"):  # the obstacles of one of the emulator's bundled worlds
+        obstacle_map = world_obstacle_map(config.map.removeprefix("world:"))
+    elif config.map:
+        obstacle_map = json.loads(Path(config.map).read_text())
+    fence = json.loads(Path(config.geofence).read_text()) if config.geofence else None
     if fence is not None:
         from mission.geo import parse_area
 
-        parse_area(fence)  # a bad fence stops the service at start, not at the first mission
-    allowed = args.allow_vehicles or _vehicle_ids(DEFAULT_ALLOWED_VEHICLES)
-    return ServiceSettings(db_url=args.db, signing_key=signing_key(args), gcs_urls=args.connect or ["udpin://0.0.0.0:14550"],
-                           time_scale=args.time_scale, origin=args.origin, obstacle_map=obstacle_map,
-                           geofence=fence, allowed_vehicles=allowed,
-                           limits=MissionLimits(max_range_m=args.max_range_m))
+        parse_area(fence)
+    allowed = config.allow_vehicles or parse_vehicle_ids(DEFAULT_ALLOWED_VEHICLES)
+    from gcs.networks import networks_from_flags
+
+    networks = networks_from_flags(args.connect, getattr(args, "network", None), allowed)  # NetworkError: a ValueError
+    return ServiceSettings(db_url=config.db, signing_key=signing_key(config), gcs_urls=list(config.connect),
+                           time_scale=config.time_scale, origin=config.origin, obstacle_map=obstacle_map,
+                           geofence=fence, allowed_vehicles=allowed, networks=networks,
+                           limits=MissionLimits(max_range_m=config.max_range_m),
+                           cors_origins=tuple(config.cors_origin), metrics_token=config.metrics_token)
 
 
-def signing_key(args: argparse.Namespace) -> bytes | None:
-    """The key of --signing-key-file, created on first use; None without the flag."""
+def signing_key(args) -> bytes | None:
+    """The key of --signing-key-file (args: the flags or UavClusterSettings), created on first use;
+    None without the flag."""
     if not getattr(args, "signing_key_file", None):
         return None
     from gcs.signing import load_or_create_key_file
@@ -155,9 +182,10 @@ def _uvicorn(args: argparse.Namespace, settings) -> int:
 
     from .app import create_app
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings, max_body_bytes=args.max_body_bytes), host=args.host, port=args.port,
-                log_level=args.log_level, access_log=False)
+    config = UavClusterSettings.from_args(args)
+    logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(settings, max_body_bytes=config.max_body_bytes), host=config.host, port=config.port,
+                log_level=config.log_level, access_log=False)
     return 0
 
 
@@ -165,7 +193,7 @@ def run_serve(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     try:
         settings = _settings(args)
-    except (OSError, ValueError) as exc:  # unreadable or invalid --map / --geofence
+    except (OSError, ValueError) as exc:  # unreadable or invalid --map / --geofence, a bad UAVCLUSTER_* value
         print(f"uavcluster serve: {exc}", file=sys.stderr)
         return 2
     return _uvicorn(args, settings)
@@ -177,7 +205,7 @@ def run_officer(args: argparse.Namespace) -> int:
     from .auth import add_officer, revoke_officer
     from .db import Officer, make_engine, session_factory
 
-    engine = make_engine(args.db)
+    engine = make_engine(UavClusterSettings.from_args(args).db)
     with session_factory(engine)() as s:
         if args.officer_action == "add":
             try:
@@ -203,34 +231,60 @@ def up_allowed_vehicles(args: argparse.Namespace) -> frozenset[int]:
     return args.allow_vehicles or frozenset(range(1, args.vehicles + 1))
 
 
+def up_networks(args: argparse.Namespace) -> list:
+    """`up --networks K`: emulator k's network (gcs.networks.NetworkSpec), listening on --gcs-port + k with
+    sysid_offset k * 100 per started hundred of --vehicles (5 vehicles: ids 1-5, 101-105; 200: 1-200, 201-400)."""
+    from gcs.networks import NetworkSpec
+
+    step = 100 * math.ceil(args.vehicles / 100)
+    return [NetworkSpec(f"net{k}", f"udpin://0.0.0.0:{args.gcs_port + k}", k * step,
+                        frozenset(range(1, args.vehicles + 1))) for k in range(args.networks)]
+
+
 def run_up(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     from .auth import add_officer
     from .db import make_engine, session_factory
 
-    args.connect = args.connect or [f"udpin://0.0.0.0:{args.gcs_port}"]
+    if not 1 <= args.networks <= 8 or (args.networks > 1 and (args.network or args.connect)):
+        print("uavcluster up: --networks wants 1 to 8, and starts its own networks (no --network or --connect)",
+              file=sys.stderr)
+        return 2
+    networks = up_networks(args) if args.networks > 1 else []
+    args.network = networks or None
+    args.connect = None if networks else (args.connect or [f"udpin://0.0.0.0:{args.gcs_port}"])
     args.allow_vehicles = up_allowed_vehicles(args)
-    if args.time_scale == 1.0 and args.speedup != 1.0:
+    if args.time_scale is None and args.speedup != 1.0:
         args.time_scale = args.speedup
     try:
-        key = signing_key(args)  # before the emulator starts: it reads the same file
+        config = UavClusterSettings.from_args(args)
+        key = signing_key(config)  # before the emulator starts: it reads the same file
     except ValueError as exc:
         print(f"uavcluster up: {exc}", file=sys.stderr)
         return 2
-    engine = make_engine(args.db)
+    engine = make_engine(config.db)
     with session_factory(engine)() as s:
         token = add_officer(s, args.officer, "commander")
     engine.dispose()
     sim_cmd = [sys.executable, "-m", "autopilot_sim", "--vehicles", str(args.vehicles), "--world", args.world,
-               "--speedup", str(args.speedup), "--gcs-port", str(args.gcs_port),
-               "--param", f"BAT1_CAPACITY={args.battery_mah:g}", "--quiet"]
+               "--speedup", str(args.speedup), "--param", f"BAT1_CAPACITY={args.battery_mah:g}", "--quiet"]
     if key is not None:
-        sim_cmd += ["--signing-key", str(Path(args.signing_key_file).expanduser().resolve())]
-    sim = subprocess.Popen(sim_cmd, cwd=Path(__file__).resolve().parent.parent)
-    base = f"http://{args.host}:{args.port}"
+        sim_cmd += ["--signing-key", str(Path(config.signing_key_file).expanduser().resolve())]
+    # Emulator k sends to GCS port --gcs-port + k (inside the gap 14550-14559 that the first emulator's API
+    # ports skip), its vehicles stand on the spawn slots after emulator k-1's, and its API ports start
+    # 1000 above the previous emulator's.
+    sims = [subprocess.Popen([*sim_cmd, "--gcs-port", str(args.gcs_port + k), *(
+        ["--spawn-slot-base", str(k * args.vehicles), "--api-port-base", str(14540 + 1000 * k)] if k else [])],
+        cwd=Path(__file__).resolve().parent.parent) for k in range(args.networks)]
+    base = f"http://{config.host}:{config.port}"
+    gcs_ports = (f"UDP {args.gcs_port}" if not networks else
+                 "UDP " + ", ".join(f"{n.url.rsplit(':', 1)[1]} (network {n.name}, vehicles "
+                                    f"{n.sysid_offset + 1}-{n.sysid_offset + args.vehicles})" for n in networks))
+    headline = (f"uav-cluster is starting: {args.vehicles * args.networks} simulated quadrotors (world {args.world!r}),"
+                f" GCS on {gcs_ports},")
     print(f"""
-uav-cluster is starting: {args.vehicles} simulated quadrotors (world {args.world!r}), GCS on UDP {args.gcs_port},
-API on {base} (OpenAPI: {base}/docs), database {args.db}.
+{headline}
+API on {base} (OpenAPI: {base}/docs), database {config.db}.
 
 Token of officer {args.officer!r} (commander):
   export TOKEN={token}
@@ -242,8 +296,10 @@ First mission (a PM2.5 survey of the demo area, before sprinkling):
     try:
         return _uvicorn(args, _settings(args, None if args.map else world_obstacle_map(args.world)))
     finally:
-        sim.send_signal(signal.SIGTERM)
-        try:
-            sim.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
+        for sim in sims:
+            sim.send_signal(signal.SIGTERM)
+        for sim in sims:
+            try:
+                sim.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                sim.kill()
