@@ -47,6 +47,7 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
     from gcs.cli import _takeoff
     from gcs.control.consensus import Leader, Limits
     from gcs.control.formation import Formation
+    from gcs.errors import GcsError
     from gcs.formation_flight import FormationFlight, FormationPlan
     from gcs.frames import FleetFrame
     from gcs.ground_control import GroundControl
@@ -58,11 +59,19 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
     gcs = GroundControl()
     try:
         links = [await gcs.add_network(spec) for spec in specs]
-        everyone = sorted(specs[0].vehicle_ids().union(*(s.vehicle_ids() for s in specs[1:])))
-        await gcs.wait_for_vehicles(everyone, timeout_s=60.0 + 0.3 * len(everyone))
-        await _takeoff(gcs, everyone, 12.0, 1.0)
-        frame = FleetFrame.at_home_of(gcs.vehicle(everyone[0]))
         groups = [sorted(spec.vehicle_ids()) for spec in specs]
+        everyone = [s for ids in groups for s in ids]
+        t0 = time.monotonic()
+        try:
+            await gcs.wait_for_vehicles(everyone, timeout_s=60.0 + 0.3 * len(everyone))
+        except GcsError as exc:
+            return _not_flown(specs, links, groups, gcs, f"not every vehicle was ready: {exc}"[:300])
+        ready_s = round(time.monotonic() - t0, 1)
+        try:
+            await _takeoff(gcs, everyone, 12.0, 1.0)
+        except GcsError as exc:  # reported with what each network's link carried, not raised
+            return _not_flown(specs, links, groups, gcs, _short(str(exc)), ready_s)
+        frame = FleetFrame.at_home_of(gcs.vehicle(everyone[0]))
 
         def centroid(ids: list[int]) -> np.ndarray:
             return np.array([frame.vehicle_origin(gcs.vehicle(s)) + gcs.vehicle(s).pos_ned_m for s in ids]).mean(axis=0)
@@ -79,24 +88,53 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
                                  limits=Limits(along_track_min_mps=None, speed_max_mps=5.0), rate_hz=rate_hz,
                                  avoidance=avoidance)
             flights.append(FormationFlight(gcs, ids, plan, frame))
-        stats = await asyncio.gather(*(f.run(seconds) for f in flights))
+        try:
+            stats = await asyncio.gather(*(f.run(seconds) for f in flights))
+        except GcsError as exc:  # e.g. a message-rate request or OFFBOARD switch never acknowledged
+            for flight in flights:
+                flight.stop()  # the emulators are stopped next: nothing is left flying
+            return _not_flown(specs, links, groups, gcs, _short(str(exc)), ready_s)
         per_network = []
         for spec, link, ids, flight, st in zip(specs, links, groups, flights, stats, strict=True):
             pos, _, _ = flight.measured()
             err = np.linalg.norm(pos - flight.controller.slots(flight.plan.reference(seconds)), axis=1)
-            streams = [link.stats[key] for key in link.stats if key[0] in set(ids)]
-            received = sum(x.received for x in streams)
-            lost = sum(x.lost for x in streams)
             per_network.append({"network": spec.name, "sysid_offset": spec.sysid_offset,
                                 "vehicle_ids": f"{ids[0]}-{ids[-1]}", "vehicles": len(ids), **st.summary(),
-                                "final_formation_error_m": round(float(err.max()), 3),
-                                "mavlink_received": received,
-                                "mavlink_loss_fraction": round(lost / (received + lost), 4) if received else None})
+                                "final_formation_error_m": round(float(err.max()), 3), **_link_figures(link, ids)})
         for flight in flights:
             await flight.disengage()
-        return {"per_network": per_network, "total": _totals(per_network, stats)}
+        return {"flown": True, "ready_s": ready_s, "per_network": per_network, "total": _totals(per_network, stats)}
     finally:
         await gcs.close()
+
+
+def _link_figures(link, ids: list[int]) -> dict:
+    wanted = set(ids)
+    streams = [st for key, st in link.stats.items() if key[0] in wanted]
+    received = sum(x.received for x in streams)
+    lost = sum(x.lost for x in streams)
+    return {"mavlink_received": received,
+            "mavlink_loss_fraction": round(lost / (received + lost), 4) if received else None}
+
+
+def _short(error: str) -> str:
+    """A takeoff error names every failed vehicle; keep how many and the first reason."""
+    failed = error.count("vehicle ")
+    return f"{failed} vehicle(s) failed, e.g. {error[:200]}" if failed > 1 else error[:300]
+
+
+def _not_flown(specs, links, groups, gcs, error: str, ready_s: float | None = None) -> dict:
+    """What each network carried when the fleet could not be taken off: the loop did not keep up."""
+    rows = []
+    for spec, link, ids in zip(specs, links, groups, strict=True):
+        heard = [s for s in ids if gcs.state.vehicle(s) is not None]
+        rows.append({"network": spec.name, "sysid_offset": spec.sysid_offset, "vehicle_ids": f"{ids[0]}-{ids[-1]}",
+                     "vehicles": len(ids), "vehicles_heard": len(heard),
+                     "vehicles_airborne": sum(1 for s in heard if gcs.vehicle(s).in_air), **_link_figures(link, ids)})
+    total = {"vehicles": sum(r["vehicles"] for r in rows), "vehicles_heard": sum(r["vehicles_heard"] for r in rows),
+             "vehicles_airborne": sum(r["vehicles_airborne"] for r in rows),
+             "mavlink_received": sum(r["mavlink_received"] for r in rows)}
+    return {"flown": False, "error": error, "ready_s": ready_s, "per_network": rows, "total": total}
 
 
 def _totals(per_network: list[dict], stats: list) -> dict:

@@ -32,6 +32,7 @@ from .errors import GcsError
 from .formation_flight import AVOIDANCE_MODES, FormationFlight, FormationPlan
 from .frames import FleetFrame
 from .ground_control import GroundControl
+from .networks import NetworkError, NetworkSpec, check_networks
 from .obstacle_map import load_geojson
 from .signing import SigningError, load_or_create_key_file
 from .trust import parse_vehicle_ids
@@ -45,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signing-key-file", default=None, metavar="PATH",
                    help="MAVLink 2 signing key (created with mode 0600 if missing), as `uavcluster serve` takes it")
     p.add_argument("--connect", default="udpin://0.0.0.0:14550", help="MAVLink URL (default udpin://0.0.0.0:14550)")
+    p.add_argument("--network", action="append", default=None, metavar="NAME=URL[,sysid_offset=N][,allow=IDS]...",
+                   help="a MAVLink network instead of --connect (repeatable, as `uavcluster serve --network`; without"
+                        " allow=, any of its system ids 1-250): --vehicles then names vehicle ids, offset + sysid")
     p.add_argument("--vehicles", default="5", help="a count (the first N heard) or a list of system ids: 1,2,5-8")
     p.add_argument("--allow-vehicles", default=None, metavar="IDS",
                    help="system ids that may become vehicles (default: the --vehicles list; with a count, any"
@@ -182,7 +186,16 @@ async def _main(args: argparse.Namespace) -> int:
     if args.action == "signing":
         return await _signing(args, key)
     gcs = GroundControl(allowed_vehicles=_allowed(args))
-    await gcs.connect(args.connect, tlog_path=args.tlog, signing_key=key)
+    if args.network:
+        try:
+            specs = [NetworkSpec.parse(text).with_default_allowed(range(1, 251)) for text in args.network]
+            check_networks(specs)
+        except NetworkError as exc:
+            raise GcsError(str(exc)) from exc
+        for spec in specs:
+            await gcs.add_network(spec, signing_key=key)
+    else:
+        await gcs.connect(args.connect, tlog_path=args.tlog, signing_key=key)
     try:
         if args.action == "status":
             await asyncio.sleep(2.0)
