@@ -13,6 +13,8 @@ from pymavlink.dialects.v20 import common as m
 
 from gcs.ground_control import GroundControl
 from gcs.networks import NetworkError, NetworkSpec, check_networks, network_sysid, networks_from_flags, vehicle_id
+from gcs.signing import load_or_create_key_file, timestamp_now
+from gcs.tlog import read_tlog
 
 
 class FakeVehicle:
@@ -105,6 +107,44 @@ def test_a_frame_from_network_b_claiming_sysid_1_cannot_touch_network_a_vehicle_
     assert facts["dropped_by_link"][("a", "foreign_sender")] == 1  # B's sender on A's port
     assert facts["to_b"] == (1, m.MAV_CMD_NAV_LAND)  # vehicle 101 is system 1 on network B
     assert facts["to_a"] == (1, m.MAV_CMD_NAV_TAKEOFF)
+
+
+async def _signed_and_unsigned_networks(tmp_path):
+    key_file = tmp_path / "a.key"
+    gcs = GroundControl()
+    a = await gcs.add_network(NetworkSpec.parse(f"a=udpin://127.0.0.1:0,allow=1-5,signing_key_file={key_file}"))
+    b = await gcs.add_network(NetworkSpec.parse(f"b=udpin://127.0.0.1:0,sysid_offset=100,allow=1-5,"
+                                                f"tlog={tmp_path / 'b.tlog'}"))
+    signed, unsigned_a, on_b = FakeVehicle(2), FakeVehicle(3), FakeVehicle(2)
+    key = load_or_create_key_file(key_file)  # the file add_network created for network a
+    signed.mav.signing.secret_key = key
+    signed.mav.signing.sign_outgoing = True
+    signed.mav.signing.timestamp = timestamp_now()
+    try:
+        for v, link in ((signed, a), (unsigned_a, a), (on_b, b)):
+            v.heartbeat(link.local_port)
+        await _until(lambda: a.bytes_in >= signed.sent + unsigned_a.sent and b.bytes_in >= on_b.sent, "frames")
+        await _until(lambda: gcs.state.vehicle(102) is not None, "vehicle 102")
+        ids = [v.sysid for v in gcs.vehicles()]
+        sent_to_b = b.send(102, m.MAVLink_command_long_message(102, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
+        return ids, a.bad_frames, sent_to_b
+    finally:
+        for v in (signed, unsigned_a, on_b):
+            v.close()
+        await gcs.close()
+
+
+def test_each_network_has_its_own_signing_key_and_tlog(tmp_path):
+    ids, bad_on_a, sent = asyncio.run(_signed_and_unsigned_networks(tmp_path))
+    assert ids == [2, 102]  # a's signed vehicle 2 and b's unsigned one; a's unsigned vehicle 3 refused
+    assert bad_on_a == 1 and sent
+    parser = m.MAVLink(None)
+    frames = [parser.parse_char(packet) for _, packet in read_tlog(tmp_path / "b.tlog")]
+    # b's tlog holds its frames as they were on the wire: vehicle 102 is system 2 there, both ways.
+    heard = [(f.get_srcSystem(), f.get_type()) for f in frames if f is not None and f.get_srcSystem() != 255]
+    assert heard == [(2, "HEARTBEAT")]
+    commands = [f for f in frames if f is not None and f.get_type() == "COMMAND_LONG"]
+    assert [c.target_system for c in commands] == [2]
 
 
 def test_network_spec_parsing_and_the_id_scheme():
