@@ -13,11 +13,15 @@ from typing import Annotated, Any
 from fastapi import Path, Query
 from pydantic import BaseModel, Field
 
+from gcs.networks import MAX_VEHICLE_ID
+
 MAX_ROW_ID = 2**31 - 1  # PostgreSQL INTEGER; SQLite's 64-bit rowid holds it too
-MAX_SYSID = 255  # MAVLink system ids are one byte
+# A vehicle id is its network's sysid_offset + its MAVLink system id (gcs.networks): past 255 with several networks.
+MAX_SYSID = MAX_VEHICLE_ID
 
 MissionId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="mission id")]
-VehicleId = Annotated[int, Path(ge=1, le=MAX_SYSID, description="MAVLink system id of the vehicle")]
+VehicleId = Annotated[int, Path(ge=1, le=MAX_SYSID,
+                                description="vehicle id: its network's sysid_offset + its MAVLink system id")]
 MissionRef = Annotated[int, Query(ge=1, le=MAX_ROW_ID, description="mission id")]
 OfficerName = Annotated[str, Path(min_length=1, max_length=80, description="officer name")]
 WatershedName = Annotated[str, Path(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.-]+$")]  # as WaterSpec
