@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from prometheus_client.core import CounterMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 
@@ -48,6 +48,21 @@ class _MavlinkDrops(Collector):
         bad = sum(link.bad_frames for link in self.gcs.links)
         family.add_metric(["bad_frame", ""], bad)
         yield family
+        # The same per MAVLink network (gcs.networks: one link each), and how many vehicles each carries.
+        per_network = CounterMetricFamily("uavc_mavlink_network_dropped", "MAVLink frames dropped, per network",
+                                          labels=["network", "reason"])
+        for (network, reason), n in sorted(self.gcs.trust.dropped_by_link.items()):
+            per_network.add_metric([network, reason], n)
+        for link in self.gcs.links:
+            per_network.add_metric([link.name, "bad_frame"], link.bad_frames)
+        yield per_network
+        vehicles = GaugeMetricFamily("uavc_network_vehicles", "vehicles heard, per MAVLink network", labels=["network"])
+        counts = {link.name: 0 for link in self.gcs.links}
+        for v in self.gcs.vehicles():
+            counts[v.link] = counts.get(v.link, 0) + 1
+        for network, n in sorted(counts.items()):
+            vehicles.add_metric([network], n)
+        yield vehicles
 
 
 class MetricsMiddleware:

@@ -11,6 +11,7 @@ import pymap3d
 import pytest
 from pymavlink.dialects.v20 import common as m
 
+from api.metrics import Metrics
 from gcs.ground_control import GroundControl
 from gcs.networks import NetworkError, NetworkSpec, check_networks, network_sysid, networks_from_flags, vehicle_id
 from gcs.signing import load_or_create_key_file, timestamp_now
@@ -63,6 +64,8 @@ async def _two_networks():
     a = await gcs.add_network(NetworkSpec.parse("a=udpin://127.0.0.1:0,allow=1-5"))
     b = await gcs.add_network(NetworkSpec.parse("b=udpin://127.0.0.1:0,sysid_offset=100,allow=1-5"))
     on_a, on_b, stray = FakeVehicle(1), FakeVehicle(1), FakeVehicle(150)
+    metrics = Metrics()
+    metrics.track_mavlink(gcs)
     try:
         on_a.heartbeat(a.local_port)
         on_a.position(a.local_port, 30.0)
@@ -83,6 +86,7 @@ async def _two_networks():
             "v101": (gcs.vehicle(101).lat_deg, gcs.vehicle(101).link, gcs.vehicle(101).network_sysid),
             "dropped_by_link": dict(gcs.trust.dropped_by_link),
             "snapshot": gcs.vehicle(101).snapshot(),
+            "metrics": metrics.render().decode(),
         }
         # What the GCS sends to a vehicle id goes to its network with its own system id.
         gcs.send(101, m.MAVLink_command_long_message(101, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
@@ -106,6 +110,8 @@ def test_a_frame_from_network_b_claiming_sysid_1_cannot_touch_network_a_vehicle_
     assert facts["dropped_by_link"][("b", "not_allowed")] == 1  # sysid 150 on B
     assert facts["dropped_by_link"][("a", "foreign_sender")] == 1  # B's sender on A's port
     assert facts["to_b"] == (1, m.MAV_CMD_NAV_LAND)  # vehicle 101 is system 1 on network B
+    assert 'uavc_mavlink_network_dropped_total{network="b",reason="not_allowed"} 1.0' in facts["metrics"]
+    assert 'uavc_network_vehicles{network="a"} 1.0' in facts["metrics"]
     assert facts["to_a"] == (1, m.MAV_CMD_NAV_TAKEOFF)
 
 
