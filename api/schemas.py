@@ -109,8 +109,9 @@ class VehicleMissionPublic(BaseModel):
 
 
 class VehiclePublic(Public):
-    sysid: int
-    link: str
+    sysid: int = Field(..., description="vehicle id: its network's sysid_offset + network_sysid")
+    link: str = Field(..., description="the MAVLink network (link) it is heard on")
+    network_sysid: int = Field(..., description="its own MAVLink system id on that network")
     armed: bool
     mode: str
     in_air: bool
