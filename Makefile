@@ -9,7 +9,7 @@ SPEEDUP ?= 1
 # `make run SIGNING_KEY=~/.uavcluster/signing.key`: emulator and service share one MAVLink 2 key.
 SIGNING_KEY ?=
 
-.PHONY: run test test-px4 lint bench-sim clean postgresql-server
+.PHONY: run test test-px4 test-docker lint bench-sim clean postgresql-server
 
 # The venv is rebuilt only when pyproject.toml changes, so a second run installs nothing.
 $(STAMP): pyproject.toml
@@ -39,6 +39,13 @@ test: $(KERNEL_STAMP) lint postgresql-server
 test-px4: $(KERNEL_STAMP)
 	@test -n "$(PX4_SITL_BIN)" || { echo "make test-px4: set PX4_SITL_BIN=/path/to/PX4-Autopilot/build/px4_sitl_default/bin/px4"; exit 2; }
 	$(PY) -m pytest -q tests/px4 -rs; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+
+# The Docker tier (tests/test_docker.py): builds docker/Dockerfile and runs docker/compose.yaml with
+# every Compose found (v2 and 1.29), a mission flown to done; minutes, so never part of `make test`.
+# Needs a running dockerd; base images: BASE_IMAGE/POSTGRES_IMAGE, else the local ones of
+# docker/build-local-base.sh (built first when missing). See docker/README.md.
+test-docker: $(STAMP)
+	UAVCLUSTER_TEST_DOCKER=1 $(PY) -m pytest -q tests/test_docker.py -rs -s; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PostgreSQL tests start their own server from Debian's server binaries (tests/postgres.py). As
 # root (CI), a missing server is installed here; otherwise, or if that fails, those tests skip and say why.
