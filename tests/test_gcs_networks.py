@@ -251,3 +251,21 @@ def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp
                        "vehicles 3 and 103 landed")
         finally:
             service.stop()
+
+
+def test_up_networks_and_serve_network_flags():
+    import argparse
+
+    from api.serve import add_serve_arguments, add_up_arguments, up_networks
+
+    up = argparse.ArgumentParser()
+    add_up_arguments(up)
+    specs = up_networks(up.parse_args(["--vehicles", "200", "--networks", "2"]))
+    assert [(s.name, s.url, s.sysid_offset, min(s.vehicle_ids()), max(s.vehicle_ids())) for s in specs] == [
+        ("net0", "udpin://0.0.0.0:14550", 0, 1, 200), ("net1", "udpin://0.0.0.0:14551", 200, 201, 400)]
+    assert [s.sysid_offset for s in up_networks(up.parse_args(["--vehicles", "5", "--networks", "3"]))] == [0, 100, 200]
+
+    serve = argparse.ArgumentParser()
+    add_serve_arguments(serve)
+    with pytest.raises(SystemExit):  # argparse says what is wrong with the spec and exits 2
+        serve.parse_args(["--network", "b=udpin://0.0.0.0:14551,sysid_offset=lots"])
