@@ -23,6 +23,7 @@ BENCHMARKS = {
     "fidelity": ("bench.bench_fidelity", "emulator against PX4 SIH: takeoff, offboard step, RTL figures"),
     "qp": ("bench.bench_qp", "QP backends (OSQP, DAQP, PIQP) on QPs recorded from the campaign's MPC"),
     "faults": ("bench.bench_faults", "fault campaign: service kills, forged MAVLink, CPU starvation"),
+    "console": ("bench.bench_console", "the web console in headless Chromium: first paint, frame rate, latency"),
 }
 
 

@@ -40,11 +40,8 @@ async function start() {
   document.getElementById("logout").addEventListener("click", () => logout("logged out"));
 
   const view = createMap(document.getElementById("map"));
-  try {
-    await loadBase(view);
-  } catch (err) {
-    toast(`map base: ${err.message}`);
-  }
+  // the base is drawn when it comes; the fleet does not wait for it
+  loadBase(view).catch((err) => toast(`map base: ${err.message}`));
   let missions = null;
   const draw = new DrawTool(view, (d) => missions && missions.drawChanged(d));
   missions = new Missions(view, draw, { mayCommand: who.may_command, confirm: confirmDialog, showTab });
