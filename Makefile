@@ -9,7 +9,7 @@ SPEEDUP ?= 1
 # `make run SIGNING_KEY=~/.uavcluster/signing.key`: emulator and service share one MAVLink 2 key.
 SIGNING_KEY ?=
 
-.PHONY: run test test-px4 test-docker lint bench-sim clean postgresql-server
+.PHONY: run test test-px4 test-docker lint bench-sim clean postgresql-server chromium
 
 # The venv is rebuilt only when pyproject.toml changes, so a second run installs nothing.
 $(STAMP): pyproject.toml
@@ -32,7 +32,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
-test: $(KERNEL_STAMP) lint postgresql-server
+test: $(KERNEL_STAMP) lint postgresql-server chromium
 	env -u PX4_SITL_BIN $(PY) -m pytest -q --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
@@ -55,6 +55,17 @@ postgresql-server:
 	  export DEBIAN_FRONTEND=noninteractive; \
 	  { apt-get install -y -q postgresql >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q postgresql >/dev/null; }; } \
 	    || echo "could not install postgresql: the PostgreSQL tests will skip"; \
+	fi
+
+# The web console's browser tests (tests/test_console_browser.py) and `bench console` drive Debian's
+# Chromium through Playwright. As root (CI), a missing /usr/bin/chromium is installed here; otherwise,
+# or if that fails, the browser tests skip and say how to enable them.
+chromium:
+	@if [ "$$(id -u)" = 0 ] && ! test -x /usr/bin/chromium; then \
+	  echo "installing Debian's chromium for the console's browser tests"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  { apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; }; } \
+	    || echo "could not install chromium: the browser tests will skip"; \
 	fi
 
 bench-sim: $(KERNEL_STAMP)
