@@ -7,6 +7,7 @@ of HTTPBearer's generic 403.
 
 from __future__ import annotations
 
+import hmac
 from typing import Annotated
 
 from fastapi import Depends, Request, Security
@@ -37,5 +38,18 @@ async def commander(who: Annotated[Principal, Depends(principal)]) -> Principal:
     return who
 
 
+async def metrics_reader(request: Request, svc: ServiceDep,
+                         _scheme: Annotated[object, Security(bearer)] = None) -> str:
+    """/metrics opens to an officer's token or to the scrape token of --metrics-token (which opens
+    nothing else); the name of who reads."""
+    token = svc.settings.metrics_token
+    header = request.headers.get("authorization") or ""
+    scheme, _, given = header.partition(" ")
+    if token and scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode()):
+        return "metrics-token"
+    return svc.authenticate(header or None).name
+
+
 Observer = Annotated[Principal, Depends(principal)]
+MetricsReader = Annotated[str, Depends(metrics_reader)]
 Commander = Annotated[Principal, Depends(commander)]

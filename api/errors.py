@@ -16,6 +16,10 @@ class ServiceError(Exception):
         self.message = message
 
 
+class Invalid(ServiceError):
+    """The request lacks what it needs or combines what cannot go together."""
+
+
 class NotFound(ServiceError):
     """No such mission, vehicle, officer, result or watershed."""
 
@@ -32,7 +36,8 @@ class Unavailable(ServiceError):
     """The service cannot answer this now (the fleet frame is not known yet)."""
 
 
-HTTP_STATUS: dict[type[ServiceError], int] = {NotFound: 404, Conflict: 409, Rejected: 422, Unavailable: 503}
+HTTP_STATUS: dict[type[ServiceError], int] = {Invalid: 400, NotFound: 404, Conflict: 409, Rejected: 422,
+                                              Unavailable: 503}
 
 
 def http_status(exc: ServiceError) -> int:

@@ -38,6 +38,7 @@ class FleetCommands:
     def __init__(self, svc: Service):
         self.svc = svc
         self.formations: dict[int, asyncio.Task] = {}  # sysid -> ad-hoc formation flight
+        self.flights: dict[int, FormationFlight] = {}  # sysid -> its loop (its LoopStats go to /metrics)
 
     async def command(self, action: str, sysids: Iterable[int], who: Principal, **params) -> dict[int, dict]:
         """Each vehicle's outcome {ok, error}; NotFound for an unknown vehicle, Rejected for a
@@ -107,10 +108,12 @@ async def start_formation(svc: Service, ids: list[int], shape: str = "wedge", sp
         finally:
             for s in ids:
                 svc.fleet.formations.pop(s, None)
+                svc.fleet.flights.pop(s, None)
 
     task = asyncio.create_task(fly())
     for s in ids:
         svc.fleet.formations[s] = task
+        svc.fleet.flights[s] = flight
     return {s: {"ok": True, "error": None} for s in ids}
 
 

@@ -85,6 +85,7 @@ class Service:
         self.reads = MissionReads(self.sessions, self._off_loop)
         self.missions = MissionRunner(self, self.audit, self.reads)
         self.fleet = FleetCommands(self)
+        self.metrics.track_service(self)  # after missions and fleet: the collector reads both
 
     @property
     def running(self):

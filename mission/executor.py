@@ -105,6 +105,11 @@ class MissionExecutor:
         self.on_alert = on_alert
 
     # -- common -----------------------------------------------------------------------------------
+    @property
+    def formation_flight(self) -> FormationFlight | None:
+        """The patrol's formation loop while it flies (its LoopStats are the service's loop metrics)."""
+        return self._flight
+
     def mission_time_s(self) -> float:
         """Seconds of vehicle time since the run started (the GCS clock times the emulator's speedup):
         one clock for every vehicle, so tracks of different vehicles line up."""

@@ -156,25 +156,52 @@ def assign_layers(sysids: list[int], work_alt_m: float) -> dict[int, float]:
     return {s: work_alt_m + LAYER_M * (k + 1) for k, s in enumerate(sorted(sysids))}
 
 
-def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float] | None = None) -> dict:
-    """A QGroundControl .plan file (JSON) of one vehicle's leg, PX4 multicopter."""
+# A .plan names the float frames, as QGroundControl writes them; the items sent to PX4 use the
+# _INT frames of MISSION_ITEM_INT. Every other frame (MAV_FRAME_MISSION) is written as it is.
+_QGC_FRAME = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+              M.MAV_FRAME_GLOBAL_INT: M.MAV_FRAME_GLOBAL}
+QGC_ALTITUDE_MODE_RELATIVE = 1  # QGC's AltitudeMode: above home
+
+
+def mission_fence_ne(plan: MissionPlan, margin_m: float) -> np.ndarray:
+    """The inclusion rectangle (fleet frame, north/east) around every leg and every home of the plan,
+    margin_m to spare: the fence the mission uploads, less where the vehicles stood at the upload
+    (known only then)."""
+    from gcs.geofence import fence_polygon
+
+    return fence_polygon(np.vstack([leg.points_ne() for leg in plan.legs]), margin_m)
+
+
+def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float] | None = None,
+             fence_ne: np.ndarray | None = None) -> dict:
+    """A QGroundControl .plan file (JSON) of one vehicle's leg, PX4 multicopter: its takeoff at the
+    vehicle's home, nav items in MAV_FRAME_GLOBAL_RELATIVE_ALT (3), and the mission's fence
+    (fence_ne, fleet frame) as an inclusion polygon. ValueError for a leg with no home."""
+    if not leg.home_ne:
+        raise ValueError(f"vehicle {leg.sysid}: its plan records no home, so its takeoff has no position "
+                         "(a plan stored before homes were recorded)")
     items = []
-    for k, it in enumerate(leg.items(frame, start_ne=leg.home_ne or [0.0, 0.0])):
+    for k, it in enumerate(leg.items(frame, start_ne=leg.home_ne)):
         lat = None if math.isnan(it.lat_deg) else it.lat_deg
         lon = None if math.isnan(it.lon_deg) else it.lon_deg
         alt = None if math.isnan(it.alt_m) else it.alt_m
         params = [it.param1, it.param2, it.param3, None if math.isnan(it.param4) else it.param4,
                   lat if lat is not None else 0, lon if lon is not None else 0, alt if alt is not None else 0]
         items.append({"type": "SimpleItem", "autoContinue": True, "command": int(it.command), "doJumpId": k + 1,
-                      "frame": int(it.frame), "params": params, "Altitude": alt, "AltitudeMode": 1,
-                      "AMSLAltAboveTerrain": None})
-    if home is None and leg.home_ne:
+                      "frame": int(_QGC_FRAME.get(it.frame, it.frame)), "params": params, "Altitude": alt,
+                      "AltitudeMode": QGC_ALTITUDE_MODE_RELATIVE, "AMSLAltAboveTerrain": None})
+    if home is None:
         h_lat, h_lon, _ = frame.geodetic(np.array([*leg.home_ne[:2], 0.0]))
-        home = (float(h_lat[0]), float(h_lon[0]), frame.alt_m)
-    home = home or (frame.lat_deg, frame.lon_deg, frame.alt_m)
+        home = (float(np.squeeze(h_lat)), float(np.squeeze(h_lon)), frame.alt_m)
+    polygons = []
+    if fence_ne is not None:
+        f_lat, f_lon, _ = frame.geodetic(np.column_stack([fence_ne, np.zeros(len(fence_ne))]))
+        polygons.append({"version": 1, "inclusion": True,
+                         "polygon": [[float(a), float(b)] for a, b in zip(np.atleast_1d(f_lat), np.atleast_1d(f_lon),
+                                                                           strict=True)]})
     return {"fileType": "Plan", "version": 1, "groundStation": "uav-cluster",
             "mission": {"version": 2, "firmwareType": M.MAV_AUTOPILOT_PX4, "vehicleType": M.MAV_TYPE_QUADROTOR,
                         "cruiseSpeed": leg.speed_mps, "hoverSpeed": leg.speed_mps,
                         "plannedHomePosition": list(home), "items": items},
-            "geoFence": {"version": 2, "circles": [], "polygons": []},
+            "geoFence": {"version": 2, "circles": [], "polygons": polygons},
             "rallyPoints": {"version": 2, "points": []}}

@@ -3,23 +3,21 @@ plans; dust comparisons; watershed evaluations."""
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse, Response
-
-from mission.plan import qgc_plan
+from fastapi.responses import Response
 
 from ..deps import Observer, ServiceDep
-from ..errors import NotFound
+from ..plan_export import PLAN_MEDIA_TYPE, plan_filename, plans_zip, vehicle_plan
 from ..responses import MAX_SYSID, READ, MissionId, MissionRef, WatershedName, errors, media
+from ..schemas import DustComparisonPublic, MissionResultPublic, WatershedEvaluationPublic
 
 router = APIRouter(prefix="/api/v1", tags=["results"])
 
 
 @router.get("/missions/{mission_id}/result", responses=errors(*READ, 404, 409))
-def mission_result(mission_id: MissionId, _who: Observer, svc: ServiceDep) -> dict:
+def mission_result(mission_id: MissionId, _who: Observer, svc: ServiceDep) -> MissionResultPublic:
     return svc.reads.result(mission_id)
 
 
@@ -38,24 +36,31 @@ def mission_geojson(mission_id: MissionId, _who: Observer, svc: ServiceDep) -> R
     return Response(data, media_type=media_type)
 
 
-@router.get("/missions/{mission_id}/plan", tags=["missions"], response_class=JSONResponse,
-            responses=errors(*READ, 404))
+@router.get("/missions/{mission_id}/plan", tags=["missions"], response_class=Response,
+            responses={200: {"description": "the vehicle's QGroundControl .plan (JSON, as an attachment)",
+                             "content": {PLAN_MEDIA_TYPE: {"schema": {"type": "object"}}}},
+                       **errors(400, *READ, 404)})
 def mission_plan(mission_id: MissionId, _who: Observer, svc: ServiceDep,
-                 vehicle: Annotated[int | None, Query(ge=1, le=MAX_SYSID)] = None) -> Response:
-    plan = svc.reads.plan(mission_id)
-    if vehicle is not None:
-        if vehicle not in plan.sysids:
-            raise NotFound(f"vehicle {vehicle} does not fly mission {mission_id} "
-                           f"(its vehicles: {', '.join(map(str, plan.sysids))})")
-        body = qgc_plan(plan.leg(vehicle), plan.frame)
-        return Response(json.dumps(body, indent=2), media_type="application/json", headers={
-            "Content-Disposition": f'attachment; filename="mission{mission_id}-vehicle{vehicle}.plan"'})
-    body = {"mission": mission_id, "vehicles": {str(leg.sysid): qgc_plan(leg, plan.frame) for leg in plan.legs}}
-    return JSONResponse(body)
+                 vehicle: Annotated[int | None, Query(ge=1, le=MAX_SYSID, description="the vehicle's id")] = None
+                 ) -> Response:
+    """One vehicle's plan; without `vehicle` a 400 (every vehicle's plan is `plans.zip`)."""
+    data = vehicle_plan(svc.reads.plan(mission_id), mission_id, vehicle)
+    return Response(data, media_type=PLAN_MEDIA_TYPE,
+                    headers={"Content-Disposition": f'attachment; filename="{plan_filename(mission_id, vehicle)}"'})
+
+
+@router.get("/missions/{mission_id}/plans.zip", tags=["missions"], response_class=Response,
+            responses={**media("application/zip", "every vehicle's .plan, one file each", binary=True),
+                       **errors(*READ, 404)})
+def mission_plans_zip(mission_id: MissionId, _who: Observer, svc: ServiceDep) -> Response:
+    data = plans_zip(svc.reads.plan(mission_id), mission_id)
+    return Response(data, media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="mission{mission_id}-plans.zip"'})
 
 
 @router.get("/dust/comparison", responses=errors(*READ, 404, 409))
-async def dust_comparison(before: MissionRef, after: MissionRef, _who: Observer, svc: ServiceDep) -> dict:
+async def dust_comparison(before: MissionRef, after: MissionRef, _who: Observer,
+                          svc: ServiceDep) -> DustComparisonPublic:
     return (await svc.reads.dust_comparison(before, after)).result
 
 
@@ -68,5 +73,5 @@ async def dust_comparison_png(before: MissionRef, after: MissionRef, _who: Obser
 
 
 @router.get("/watersheds/{name}/evaluation", responses=errors(*READ, 404))
-def watershed_evaluation(name: WatershedName, _who: Observer, svc: ServiceDep) -> dict:
+def watershed_evaluation(name: WatershedName, _who: Observer, svc: ServiceDep) -> WatershedEvaluationPublic:
     return svc.reads.watershed(name)
