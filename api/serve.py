@@ -84,6 +84,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="a browser origin allowed to call the API (repeat for more; default: none, CORS off)")
     p.add_argument("--metrics-token", default=None, metavar="TOKEN",
                    help="a scrape token that also opens /metrics (for Prometheus' bearer_token), besides officers'")
+    p.add_argument("--tiles", default=None, metavar="URL",
+                   help="an XYZ tile URL, e.g. https://tiles.example/{z}/{x}/{y}.png, that the web console adds "
+                        "under its offline base map (default: none, the console draws only what the service knows)")
     p.add_argument("--log-level", default=None, help="(default warning)")
 
 
@@ -140,7 +143,8 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
                            time_scale=config.time_scale, origin=config.origin, obstacle_map=obstacle_map,
                            geofence=fence, allowed_vehicles=allowed, networks=networks,
                            limits=MissionLimits(max_range_m=config.max_range_m),
-                           cors_origins=tuple(config.cors_origin), metrics_token=config.metrics_token)
+                           cors_origins=tuple(config.cors_origin), metrics_token=config.metrics_token,
+                           tiles_url=config.tiles)
 
 
 def signing_key(args) -> bytes | None:

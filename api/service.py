@@ -63,6 +63,7 @@ class ServiceSettings:
     networks: list = field(default_factory=list)  # gcs.networks.NetworkSpec each; empty: gcs_urls, one network
     cors_origins: tuple[str, ...] = ()  # browser origins allowed to call the API (none: CORS off)
     metrics_token: str | None = None  # a scrape token that opens /metrics too (Prometheus' bearer_token)
+    tiles_url: str | None = None  # an XYZ tile URL the web console draws under its own base map (api/console)
 
 
 class Service:

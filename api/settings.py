@@ -58,6 +58,7 @@ class UavClusterSettings(BaseSettings):
     log_level: str = "warning"
     cors_origin: Annotated[list[str], NoDecode] = Field(default_factory=list)
     metrics_token: str | None = None
+    tiles: str | None = None  # the web console's XYZ tile layer
     # the client's (`uavcluster mission`)
     url: str = "http://127.0.0.1:8000"
     token: str | None = None
@@ -66,6 +67,15 @@ class UavClusterSettings(BaseSettings):
     @classmethod
     def _lists(cls, value):
         return _comma_list(value)
+
+    @field_validator("tiles")
+    @classmethod
+    def _tiles(cls, value):
+        if value is not None and (not value.startswith(("http://", "https://", "/"))
+                                  or not all(part in value for part in ("{z}", "{x}", "{y}"))):
+            raise ValueError("--tiles must be an http(s) URL (or a path on this service) with {z}, {x} and {y} "
+                             f"in it, not {value!r}")
+        return value
 
     @field_validator("origin", mode="before")
     @classmethod

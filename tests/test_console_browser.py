@@ -9,6 +9,7 @@ shows (docs/console-*.png) while the tests run.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -19,18 +20,28 @@ import pytest
 
 from bench import browser
 
-from .stack import run_stack, wait_until
+from .stack import run_stack, wait_until, world_home
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(400)]
 if browser.missing():
     pytest.skip(browser.missing(), allow_module_level=True)
 
 SCREENSHOTS = os.environ.get("UAVC_CONSOLE_SCREENSHOTS")
+# `serve --tiles`: a path on the service itself, so the test needs no tile server and the page still
+# makes no request outside the service's origin
+TILES = "/static/vendor/leaflet/images/layers.png?z={z}&x={x}&y={y}"
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    with run_stack(tmp_path_factory.mktemp("console"), vehicles=3, speedup=4.0) as s:
+    workdir = tmp_path_factory.mktemp("console")
+    lat, lon, _ = world_home()
+    fence = workdir / "fence.geojson"  # 1.2 km square around home: the console draws it
+    ring = [[lon + dx / (111320 * math.cos(math.radians(lat))), lat + dy / 111320]
+            for dx, dy in ((-600, -600), (600, -600), (600, 600), (-600, 600), (-600, -600))]
+    fence.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
+    with run_stack(workdir, vehicles=3, speedup=4.0,
+                   service_args=["--tiles", TILES, "--geofence", str(fence)]) as s:
         yield s
 
 
@@ -61,9 +72,11 @@ def _login(page, stack, token: str) -> None:
 
 
 def _shot(page, name: str) -> None:
-    if SCREENSHOTS:
+    if SCREENSHOTS:  # without the test's stand-in tiles: the README shows the offline base map
         Path(SCREENSHOTS).mkdir(parents=True, exist_ok=True)
+        page.evaluate("() => document.querySelector('.leaflet-tile-pane').style.visibility = 'hidden'")
         page.screenshot(path=str(Path(SCREENSHOTS) / f"console-{name}.png"))
+        page.evaluate("() => document.querySelector('.leaflet-tile-pane').style.visibility = ''")
 
 
 def _click_map(page, lonlat: list[float]) -> None:
@@ -93,8 +106,11 @@ def test_console_is_served_from_the_service_with_no_outside_request(stack, page)
     _login(page, stack, stack.commander)
     assert page.inner_text("#officer") == "alice (commander)"
     assert page.locator(".vrow").count() == 3
-    # the base map comes from the service: the demo world's obstacles are drawn (Leaflet circles)
-    assert page.evaluate("() => window.uavcConsole.view.layers.known.getLayers()[0].getLayers().length") >= 1
+    # the base map comes from the service: the demo world's obstacles (Leaflet circles) and the geofence
+    known = page.evaluate("() => window.uavcConsole.view.layers.known.getLayers().map(l => l.getLayers().length)")
+    assert len(known) == 2 and known[0] >= 1 and known[1] == 1, known
+    # and `serve --tiles` adds its XYZ layer
+    page.wait_for_function("performance.getEntriesByType('resource').some(e => e.name.includes('layers.png?z='))")
     outside = [u for u in page.requests if not u.startswith((stack.service.url, "data:", "blob:"))]
     assert not outside, outside
     _shot(page, "fleet")

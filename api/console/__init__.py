@@ -9,27 +9,16 @@ may not do. Leaflet is vendored under static/vendor/leaflet, so nothing is fetch
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, Request, Security
+from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
-from fastapi.security import HTTPBearer
 from fastapi.staticfiles import StaticFiles
 
-from ..auth import Principal
+from ..deps import Observer, ServiceDep
 from ..errors import ServiceError
 from ..responses import errors
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
-
-_bearer = HTTPBearer(auto_error=False, description="an officer's token (`uavcluster officer add`)")
-
-
-async def _officer(request: Request, _scheme: Annotated[object, Security(_bearer)] = None) -> Principal:
-    return request.app.state.service.authenticate(request.headers.get("authorization"))
-
-
-Officer = Annotated[Principal, Depends(_officer)]
 
 router = APIRouter()
 
@@ -46,17 +35,16 @@ def console_alias() -> RedirectResponse:
 
 
 @router.get("/api/v1/console/whoami", tags=["console"], responses=errors(401))
-def whoami(who: Officer) -> dict:
+def whoami(who: Observer) -> dict:
     """The officer the token belongs to and whether it may command (the console hides commands otherwise)."""
     return {"name": who.name, "role": who.role, "may_command": who.may_command}
 
 
 @router.get("/api/v1/console/map", tags=["console"], responses=errors(401))
-def console_map(request: Request, _who: Officer) -> dict:
+def console_map(svc: ServiceDep, _who: Observer) -> dict:
     """What the console's offline base map is drawn from: the known obstacles (GeoJSON, Points carry
     radius_m), the geofence (Polygon or null), the fleet frame's origin (null until a vehicle has
     reported its home) and the XYZ tile URL of `serve --tiles` (null: no tile layer)."""
-    svc = request.app.state.service
     try:
         frame = svc.frame()
         origin = {"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg, "alt_m": frame.alt_m}
@@ -64,7 +52,7 @@ def console_map(request: Request, _who: Officer) -> dict:
         origin = None
     return {"obstacles": svc.settings.obstacle_map or {"type": "FeatureCollection", "features": []},
             "geofence": svc.settings.geofence, "origin": origin,
-            "tiles_url": getattr(request.app.state, "console_tiles_url", None)}
+            "tiles_url": svc.settings.tiles_url}
 
 
 def include_console(app: FastAPI) -> None:
