@@ -132,11 +132,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _water_lines(ev: dict) -> list[str]:
+    from mission.water_eval import CLASS_LABELS, REPORTED_CLASSES
+
+    labels = dict(zip(REPORTED_CLASSES, CLASS_LABELS, strict=True))  # worse_than_V is written 劣V
     o = ev["overall"]
-    lines = [f"watershed: class {o['class']} ({o['status']}), PI {o['pi']:.3f}; mean site PI {ev['mean_site_pi']:.3f}",
-             "sites per class: " + ", ".join(f"{k} {v}" for k, v in ev["class_counts"].items()),
+    lines = [f"watershed: class {labels.get(o['class'], o['class'])} ({o['status']}), PI {o['pi']:.3f}; "
+             f"mean site PI {ev['mean_site_pi']:.3f}",
+             "sites per class: " + ", ".join(f"{labels.get(k, k)} {v}" for k, v in ev["class_counts"].items()),
              "mild pollution (PI > 0.4): " + (", ".join(f"site {s}" for s in ev["mild_pollution_sites"]) or "none")]
-    lines += [f"  site {s['site']:>3}: class {s['class']:<3} PI {s['pi']:.3f}" for s in ev["sites"]]
+    lines += [f"  site {s['site']:>3}: class {labels.get(s['class'], s['class']):<3} PI {s['pi']:.3f}"
+              for s in ev["sites"]]
     return lines
 
 

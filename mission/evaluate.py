@@ -102,7 +102,8 @@ def evaluate_water(plan: MissionPlan, spec: Mapping, samples: Samples) -> Evalua
         lon, lat = (float(x) for x in geo.local_to_lonlat(frame, np.array([where]))[0])
         features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat]},
                          "properties": {"site": site, "period": period, **means[site],
-                                        "class": water_eval.class_name(ev.water_class), "pi": round(ev.pi, 3),
+                                        "class": water_eval.class_name(ev.water_class),
+                                        "class_label": water_eval.class_label(ev.water_class), "pi": round(ev.pi, 3),
                                         "mild_pollution": ev.mild_pollution}})
     result = {"type": "water_sampling", "period": period, "watershed": spec.get("watershed"),
               "sites_planned": planned, "sites_sampled": sorted(means),
@@ -168,13 +169,15 @@ def _water_png(features: list[dict], period: str) -> bytes:
 
     from matplotlib.figure import Figure
 
-    colours = {"I": "#1a9850", "II": "#91cf60", "III": "#fee08b", "IV": "#fc8d59", "V": "#d73027"}
+    colours = {"I": "#1a9850", "II": "#91cf60", "III": "#fee08b", "IV": "#fc8d59", "V": "#d73027",
+               water_eval.WORSE_THAN_V_NAME: "#5e3c99"}
     fig = Figure(figsize=(7, 6), dpi=100)
     ax = fig.add_subplot()
     for f in features:
         lon, lat = f["geometry"]["coordinates"]
         p = f["properties"]
         ax.scatter([lon], [lat], s=120, color=colours.get(p["class"], "grey"), edgecolor="black", zorder=3)
+        # the class's name, not its label: matplotlib's bundled font has no CJK glyph for 劣V
         ax.annotate(f"{p['site']}: {p['class']} ({p['pi']:.2f})", (lon, lat), textcoords="offset points",
                     xytext=(6, 6), fontsize=8)
     for name, colour in colours.items():

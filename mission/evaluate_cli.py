@@ -52,16 +52,17 @@ def format_report(result: we.WatershedEvaluation, source: str) -> str:
         if e.grade.max_membership_class != e.water_class:
             notes.append(f"max membership {we.class_name(e.grade.max_membership_class)}")
         rows.append([
-            str(site), we.class_name(e.water_class), f"{e.pi:.3f}", we.CLASS_STATUS[e.water_class - 1],
+            str(site), we.class_label(e.water_class), f"{e.pi:.3f}", we.CLASS_STATUS[e.water_class - 1],
             *(f"{e.periods[p].pi:.3f}" if p in e.periods else "-" for p in we.PERIODS),
             *(f"{m:.2f}" for m in e.grade.composite), "; ".join(notes),
         ])
     lines += _table(headers, rows)
     overall = result.overall
-    counts = ", ".join(f"{name} {n}" for name, n in result.class_counts.items())
+    labels = dict(zip(we.REPORTED_CLASSES, we.CLASS_LABELS, strict=True))
+    counts = ", ".join(f"{labels[name]} {n}" for name, n in result.class_counts.items())
     lines += [
         "",
-        f"Watershed: class {we.class_name(overall.water_class)} ({we.CLASS_STATUS[overall.water_class - 1]}), "
+        f"Watershed: class {we.class_label(overall.water_class)} ({we.CLASS_STATUS[overall.water_class - 1]}), "
         f"PI {overall.pi:.3f} from the per-period means over all sites; mean site PI {result.mean_site_pi:.3f}",
         f"Sites per class: {counts}",
         "Mild pollution (PI > 0.4): " + (", ".join(f"site {s} (PI {result.sites[s].pi:.3f})"
@@ -69,7 +70,8 @@ def format_report(result: we.WatershedEvaluation, source: str) -> str:
         "Worst sites: " + ", ".join(f"{s} (PI {result.sites[s].pi:.3f})" for s in result.worst_sites),
         "Period weights: " + ", ".join(f"{p} {w:.3f}" for p, w in weights.weights.items())
         + f" (AHP consistency ratio {weights.consistency_ratio:.3f})",
-        "PI bands: <= 0.10 I, 0.10-0.25 II, 0.25-0.40 III, 0.40-0.55 IV, > 0.55 V",
+        "PI bands: <= 0.10 I, 0.10-0.25 II, 0.25-0.40 III, 0.40-0.55 IV, > 0.55 V; "
+        "劣V: band V with the indicators beyond the class V limits (class position > 5.5)",
     ]
     return "\n".join(lines)
 

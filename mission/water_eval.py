@@ -52,10 +52,22 @@ Composite and PI
 
     and PI > 0.40 ("mild pollution" in the paper) means the composite leans to class IV or worse, the
     class Chinese surface-water reports call mild pollution. PI saturates at 0.625 (all class V): the
-    scale does not grade water beyond class V.
+    membership scale does not grade water beyond class V; the class below does.
+
+Worse than class V (劣V)
+    Chinese water reports give water beyond the class V limits a sixth class, 劣V ("worse_than_V",
+    class number 6, "severe pollution"). Memberships stop at class V, so the sixth class is read off
+    the unclipped class positions instead: the *class position* of an evaluation is the weighted mean
+    of its indicators' positions u (u = 5.5 is exactly the class V limit, beyond it u grows with the
+    last interval's slope), averaged over periods with the period weights like the composite. Water
+    is 劣V when its PI is in the class V band and its class position is beyond 5.5: on the weighted
+    average its indicators exceed the class V limits. A sample with pH outside 6-9 meets no class
+    and is 劣V (its position counts as at least 6). Both conditions only grow as an indicator worsens,
+    so the class stays monotone. The single-factor class of one indicator beyond its class V limit
+    is 劣V too (6).
 
 Class
-    `water_class` is the PI band. `max_membership_class` is the class with the largest composite
+    `water_class` is the PI band (or 劣V, above). `max_membership_class` is the class with the largest composite
     membership (ties go to the worse class) and is reported alongside. The headline uses the band because
     maximum membership is not monotone on ordered classes: b = (0.42, 0.58, 0, 0, 0) is class II, and
     worsening one indicator so that 0.2 of class II moves to class III gives (0.42, 0.38, 0.2, 0, 0),
@@ -78,9 +90,14 @@ GRADED_INDICATORS = ("COD", "TP", "NH3N", "DO")
 PERIODS = ("annual", "flood", "normal", "dry")
 SAMPLED_PERIODS = ("flood", "normal", "dry")
 WATERBODIES = ("river", "lake")
-CLASS_NAMES = ("I", "II", "III", "IV", "V")
-CLASS_STATUS = ("excellent", "good", "fair", "mild pollution", "moderate pollution")
+CLASS_NAMES = ("I", "II", "III", "IV", "V")  # the classes memberships are over
 N_CLASSES = len(CLASS_NAMES)
+WORSE_THAN_V = N_CLASSES + 1  # class number of water beyond the class V limits
+WORSE_THAN_V_NAME, WORSE_THAN_V_LABEL = "worse_than_V", "劣V"
+REPORTED_CLASSES = (*CLASS_NAMES, WORSE_THAN_V_NAME)  # what `class` can be, in class-number order
+CLASS_LABELS = (*CLASS_NAMES, WORSE_THAN_V_LABEL)  # as Chinese water reports write them
+CLASS_STATUS = ("excellent", "good", "fair", "mild pollution", "moderate pollution", "severe pollution")
+CLASS_V_LIMIT_POSITION = N_CLASSES + 0.5  # class position of a value exactly on its class V limit
 
 # GB 3838-2002 limits for classes I..V, mg/L. DO is a minimum, the others are maxima.
 CLASS_LIMITS: dict[str, tuple[float, ...]] = {
@@ -134,7 +151,13 @@ def paper_table2_cod_to_mg_per_l(normalised_cod: float) -> float:
 
 
 def class_name(class_number: int) -> str:
-    return CLASS_NAMES[class_number - 1]
+    """"I".."V", or "worse_than_V" for class 6."""
+    return REPORTED_CLASSES[class_number - 1]
+
+
+def class_label(class_number: int) -> str:
+    """"I".."V", or "劣V" for class 6, as a Chinese water report writes it."""
+    return CLASS_LABELS[class_number - 1]
 
 
 # -- single indicators -----------------------------------------------------------------------------------
@@ -209,14 +232,14 @@ def memberships(indicator: str, value: float, waterbody: str = "river") -> np.nd
 
 
 def single_factor_class(indicator: str, value: float, waterbody: str = "river") -> int:
-    """GB 3838 class of one value by its limits alone: 1..5, or 6 for worse than class V."""
+    """GB 3838 class of one value by its limits alone: 1..5, or 6 (WORSE_THAN_V) beyond class V."""
     value = _check_value(indicator, value)
     if indicator == "pH":
-        return 1 if ph_compliant(value) else N_CLASSES + 1
+        return 1 if ph_compliant(value) else WORSE_THAN_V
     for k, limit in enumerate(class_limits(indicator, waterbody), start=1):
         if (value >= limit) if indicator in HIGHER_IS_BETTER else (value <= limit):
             return k
-    return N_CLASSES + 1
+    return WORSE_THAN_V
 
 
 # -- weights -----------------------------------------------------------------------------------------------
@@ -317,21 +340,31 @@ def _rounded(vector: np.ndarray | tuple[float, ...], digits: int = 4) -> list[fl
     return [round(float(v), digits) for v in vector]
 
 
+def water_class_of(pi: float, position: float) -> int:
+    """The PI band's class, or WORSE_THAN_V for a class V PI whose class position is beyond the class V
+    limit (see the module docstring)."""
+    band = class_of_pi(pi)
+    return WORSE_THAN_V if band == N_CLASSES and position > CLASS_V_LIMIT_POSITION + 1e-12 else band
+
+
 @dataclass(frozen=True)
 class Grade:
-    """What every evaluated thing reports: composite membership, level, PI and the classes."""
+    """What every evaluated thing reports: composite membership, level, PI, class position and the classes."""
 
     composite: tuple[float, ...]
     level: float
     pi: float
     water_class: int
     max_membership_class: int
+    position: float  # weighted mean class position, unclipped (5.5: on the class V limit)
 
     @classmethod
-    def of(cls, composite: np.ndarray) -> Grade:
+    def of(cls, composite: np.ndarray, position: float | None = None) -> Grade:
+        """position None: the composite's level (at most 5, so never 劣V: memberships alone cannot tell)."""
         pi = pi_of(composite)
-        return cls(tuple(float(v) for v in composite), level_of(composite), pi, class_of_pi(pi),
-                   _max_membership_class(composite))
+        position = level_of(composite) if position is None else position
+        return cls(tuple(float(v) for v in composite), level_of(composite), pi, water_class_of(pi, position),
+                   _max_membership_class(composite), float(position))
 
     @property
     def mild_pollution(self) -> bool:
@@ -340,10 +373,12 @@ class Grade:
     def to_dict(self) -> dict[str, Any]:
         return {
             "class": class_name(self.water_class),
+            "class_label": class_label(self.water_class),
             "class_number": self.water_class,
             "status": CLASS_STATUS[self.water_class - 1],
             "pi": round(self.pi, 3),
             "level": round(self.level, 3),
+            "class_position": round(self.position, 3),
             "mild_pollution": self.mild_pollution,
             "max_membership_class": class_name(self.max_membership_class),
             "max_membership_class_number": self.max_membership_class,
@@ -388,8 +423,7 @@ class SampleEvaluation(_Graded):
             "values": {k: round(v, 4) for k, v in self.values.items()},
             "indicator_memberships": {k: dict(zip(CLASS_NAMES, _rounded(v), strict=True))
                                       for k, v in self.memberships.items()},
-            "single_factor_classes": {k: (class_name(c) if c <= N_CLASSES else "worse than V")
-                                      for k, c in self.single_factor_classes.items()},
+            "single_factor_classes": {k: class_name(c) for k, c in self.single_factor_classes.items()},
             "indicator_weights": {k: round(v, 4) for k, v in self.indicator_weights.items()},
         }
 
@@ -415,10 +449,12 @@ def evaluate_sample(values: Mapping[str, float], waterbody: str = "river", *,
     weights = normalised_indicator_weights(indicator_weights)
     per_indicator = {k: memberships(k, v, waterbody) for k, v in checked.items()}
     compliant = ph_compliant(checked["pH"])
+    position = sum(weights[k] * class_position(k, checked[k], waterbody) for k in GRADED_INDICATORS)
     if compliant:
         composite = sum(weights[k] * per_indicator[k] for k in GRADED_INDICATORS)
-    else:  # pH outside 6-9 meets no class at all
+    else:  # pH outside 6-9 meets no class at all: 劣V
         composite = np.eye(N_CLASSES)[N_CLASSES - 1]
+        position = max(position, float(WORSE_THAN_V))
     return SampleEvaluation(
         values=checked,
         waterbody=waterbody,
@@ -426,7 +462,7 @@ def evaluate_sample(values: Mapping[str, float], waterbody: str = "river", *,
         single_factor_classes={k: single_factor_class(k, v, waterbody) for k, v in checked.items()},
         indicator_weights=weights,
         ph_compliant=compliant,
-        grade=Grade.of(np.asarray(composite, dtype=float)),
+        grade=Grade.of(np.asarray(composite, dtype=float), position),
     )
 
 
@@ -480,8 +516,9 @@ def evaluate_site(periods: Mapping[str, Mapping[str, float]], waterbody: str = "
     weights = {p: ahp.weights[p] / total for p in present}
     samples = {p: evaluate_sample(checked[p], waterbody, indicator_weights=indicator_weights) for p in present}
     composite = sum(weights[p] * np.asarray(samples[p].grade.composite) for p in present)
+    position = sum(weights[p] * samples[p].grade.position for p in present)
     return SiteEvaluation(site, waterbody, samples, weights, ahp.consistency_ratio, annual_derived,
-                          Grade.of(np.asarray(composite, dtype=float)))
+                          Grade.of(np.asarray(composite, dtype=float), position))
 
 
 # -- watersheds ------------------------------------------------------------------------------------------
@@ -520,7 +557,7 @@ def evaluate_watershed(sites: Mapping[int | str, Mapping[str, Mapping[str, float
     evaluated = {sid: evaluate_site(periods, waterbody, site=sid, judgment=judgment,
                                     indicator_weights=indicator_weights)
                  for sid, periods in sites.items()}
-    counts = {name: 0 for name in CLASS_NAMES}
+    counts = {name: 0 for name in REPORTED_CLASSES}
     for e in evaluated.values():
         counts[class_name(e.water_class)] += 1
     ranked = sorted(evaluated, key=lambda sid: evaluated[sid].pi, reverse=True)
@@ -550,9 +587,11 @@ def evaluate_watershed(sites: Mapping[int | str, Mapping[str, Mapping[str, float
 
 
 __all__ = [
-    "CLASS_LIMITS", "CLASS_NAMES", "CLASS_SCORES", "DEFAULT_INDICATOR_WEIGHTS", "DEFAULT_PERIOD_JUDGMENT",
-    "GRADED_INDICATORS", "INDICATORS", "MILD_POLLUTION_PI", "PERIODS", "PI_BAND_UPPER", "TP_LIMITS",
+    "CLASS_LABELS", "CLASS_LIMITS", "CLASS_NAMES", "CLASS_SCORES", "DEFAULT_INDICATOR_WEIGHTS",
+    "DEFAULT_PERIOD_JUDGMENT", "GRADED_INDICATORS", "INDICATORS", "MILD_POLLUTION_PI", "PERIODS", "PI_BAND_UPPER",
+    "REPORTED_CLASSES", "TP_LIMITS", "WORSE_THAN_V",
     "Grade", "PeriodWeights", "SampleEvaluation", "SiteEvaluation", "WaterEvaluationError", "WatershedEvaluation",
-    "class_limits", "class_of_pi", "class_position", "evaluate_sample", "evaluate_site", "evaluate_watershed",
-    "memberships", "paper_table2_cod_to_mg_per_l", "period_weights", "single_factor_class",
+    "class_label", "class_limits", "class_of_pi", "class_position", "evaluate_sample", "evaluate_site",
+    "evaluate_watershed", "memberships", "paper_table2_cod_to_mg_per_l", "period_weights", "single_factor_class",
+    "water_class_of",
 ]

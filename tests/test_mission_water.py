@@ -174,11 +174,49 @@ def test_maximum_membership_alone_is_not_monotone_which_is_why_the_class_is_the_
 def test_ph_outside_six_to_nine_fails_every_class():
     for ph in (5.9, 9.1):
         e = we.evaluate_sample({**CLEAN, "pH": ph})
-        assert not e.ph_compliant and e.water_class == 5 and e.mild_pollution
+        # meets no class at all: 劣V, as GB 3838 reports water that fails the class V limits
+        assert not e.ph_compliant and e.water_class == we.WORSE_THAN_V and e.mild_pollution
     for ph in (6.0, 9.0):
         assert we.evaluate_sample({**CLEAN, "pH": ph}).ph_compliant
     # Inside 6-9 pH carries no class information and no weight.
     assert we.evaluate_sample({**CLEAN, "pH": 6.2}).pi == we.evaluate_sample({**CLEAN, "pH": 8.8}).pi
+
+
+# Beyond every class V limit (COD 40, TP 0.4, NH3-N 2.0, DO 2.0 mg/L): Chinese reports class it 劣V.
+BEYOND_V = {"pH": 7.0, "COD": 55.0, "TP": 0.6, "NH3N": 3.0, "DO": 1.2}
+
+
+def test_a_sample_beyond_the_class_v_limits_is_worse_than_v():
+    e = we.evaluate_sample(BEYOND_V)
+    assert e.water_class == we.WORSE_THAN_V == 6 and e.grade.position > 5.5
+    assert set(e.single_factor_classes.values()) == {1, 6}  # pH meets class I, every graded indicator 劣V
+    d = e.to_dict()
+    assert (d["class"], d["class_label"], d["class_number"], d["status"]) == ("worse_than_V", "劣V", 6,
+                                                                               "severe pollution")
+    assert d["single_factor_classes"]["COD"] == "worse_than_V"
+    # On the class V limits exactly the water is still class V.
+    on_limits = we.evaluate_sample({"pH": 7.0, "COD": 40.0, "TP": 0.4, "NH3N": 2.0, "DO": 2.0})
+    assert on_limits.water_class == 5 and on_limits.grade.position == pytest.approx(5.5)
+    # three indicators beyond V and DO clean: beyond the limits on average, but the PI is band IV
+    assert we.evaluate_sample({**BEYOND_V, "DO": 8.0}).water_class == 4
+
+
+def test_a_site_and_a_watershed_report_worse_than_v_as_their_own_class():
+    ws = we.evaluate_watershed({1: {"dry": BEYOND_V, "normal": BEYOND_V}, 2: {"dry": CLEAN}})
+    assert ws.sites[1].water_class == we.WORSE_THAN_V and ws.sites[2].water_class < 5
+    assert ws.class_counts["worse_than_V"] == 1 and ws.class_counts["V"] == 0
+    assert list(ws.class_counts) == ["I", "II", "III", "IV", "V", "worse_than_V"]
+    assert ws.to_dict()["sites"][0]["class_label"] == "劣V"
+
+
+def test_cli_reports_worse_than_v_with_its_label(tmp_path):
+    path = tmp_path / "beyond.csv"
+    path.write_text("site,period,pH,COD,TP,NH3N,DO\n1,dry,7,55,0.6,3,1.2\n2,dry,7.2,12,0.08,0.3,6.5\n")
+    code, out, _ = run_cli("water", str(path))
+    assert code == 0
+    row = next(line for line in out.splitlines() if line.startswith("1 "))
+    assert row.split()[1] == "劣V" and "severe pollution" in row
+    assert "Sites per class: I 0, II 1, III 0, IV 0, V 0, 劣V 1" in out
 
 
 def test_pi_bands_follow_the_paper_scale():
