@@ -27,6 +27,7 @@ from bench.api_stack import EmulatorProcess
 SPACING_M = 5.0
 COLUMNS = 10
 GAP_M = 10.0  # between two networks' formations
+SETUP_COMMAND_TIMEOUT_S = 1.0
 
 
 def _disjoint_port_plans(n: int, k: int) -> list[tuple[int, int]]:
@@ -57,6 +58,10 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
              for k, port in enumerate(gcs_ports)]
     check_networks(specs)
     gcs = GroundControl()
+    # Two emulator processes of a few hundred vehicles on a loaded machine answer commands seconds late
+    # (they step before they read): the setup's commands wait 1 s per attempt instead of 0.35 s, 15 s in
+    # all. This is the takeoff and the OFFBOARD switch, not what the loop's figures measure.
+    gcs.command_timeout_s = SETUP_COMMAND_TIMEOUT_S
     try:
         links = [await gcs.add_network(spec) for spec in specs]
         groups = [sorted(spec.vehicle_ids()) for spec in specs]
@@ -88,12 +93,17 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
                                  limits=Limits(along_track_min_mps=None, speed_max_mps=5.0), rate_hz=rate_hz,
                                  avoidance=avoidance)
             flights.append(FormationFlight(gcs, ids, plan, frame))
+        # Engaging asks each vehicle for its position rate one after the other: on a loaded machine
+        # that alone can take minutes, so the flight phase has its own deadline and is reported.
+        flight_budget_s = seconds + 60.0 + 1.0 * n
         try:
-            stats = await asyncio.gather(*(f.run(seconds) for f in flights))
-        except GcsError as exc:  # e.g. a message-rate request or OFFBOARD switch never acknowledged
+            stats = await asyncio.wait_for(asyncio.gather(*(f.run(seconds) for f in flights)), flight_budget_s)
+        except (GcsError, TimeoutError) as exc:  # a rate request or OFFBOARD switch never acknowledged, or late
             for flight in flights:
                 flight.stop()  # the emulators are stopped next: nothing is left flying
-            return _not_flown(specs, links, groups, gcs, _short(str(exc)), ready_s)
+            why = _short(str(exc)) if isinstance(exc, GcsError) else (
+                f"engaging and flying the formations did not finish within {flight_budget_s:.0f} s")
+            return _not_flown(specs, links, groups, gcs, why, ready_s)
         per_network = []
         for spec, link, ids, flight, st in zip(specs, links, groups, flights, stats, strict=True):
             pos, _, _ = flight.measured()
@@ -174,7 +184,7 @@ def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: floa
                 sims.append(sim)
             t0 = time.monotonic()
             fly = _fly_networks(n, [s.gcs_port for s in sims], seconds, rate_hz, avoidance)
-            result = asyncio.run(asyncio.wait_for(fly, seconds + 240 + 0.5 * n * networks))
+            result = asyncio.run(asyncio.wait_for(fly, seconds + 600 + 1.0 * n * networks))
             wall_s = round(time.monotonic() - t0, 1)
         finally:
             for sim in sims:
