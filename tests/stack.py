@@ -145,10 +145,11 @@ def free_udp_port() -> int:
 @contextlib.contextmanager
 def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: str | None = None,
               link_relay: Callable[[int], contextlib.AbstractContextManager] | None = None,
-              service_args: list[str] | None = None) -> Iterator[Stack]:
+              service_args: list[str] | None = None, ready_timeout_s: float | None = None) -> Iterator[Stack]:
     """link_relay(service_gcs_port): a context manager whose value has `.port`, where the emulator's
     GCS links send instead of the service (e.g. bench.lossy_relay.LossyRelay). service_args: more
-    `uavcluster serve` options (a geofence, a range limit)."""
+    `uavcluster serve` options (a geofence, a range limit). ready_timeout_s: how long the service may
+    take to listen with every vehicle ready (default 60 s, 180 s behind a relay)."""
     db_url = db_url or f"sqlite:///{tmp_path / 'uavcluster.db'}"
     commander = officer_token(db_url, "alice", "commander")
     observer = officer_token(db_url, "bob", "observer")
@@ -167,7 +168,7 @@ def run_stack(tmp_path: Path, vehicles: int = 3, speedup: float = 4.0, db_url: s
         service = Service(free_tcp_port(), db_url, service_gcs_port or sim.gcs_port, speedup,
                           tmp_path / "service.log", list(service_args or []))
         try:
-            service.start(vehicles, timeout_s=60.0 if relay is None else 180.0)
+            service.start(vehicles, timeout_s=ready_timeout_s or (60.0 if relay is None else 180.0))
             yield Stack(sim, service, commander, observer, world_home(), relay)
         finally:
             service.stop()

@@ -41,7 +41,9 @@ def stack(tmp_path_factory):
             for dx, dy in ((-600, -600), (600, -600), (600, 600), (-600, 600), (-600, -600))]
     fence.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
     with run_stack(workdir, vehicles=3, speedup=4.0,
-                   service_args=["--tiles", TILES, "--geofence", str(fence)]) as s:
+                   service_args=["--tiles", TILES, "--geofence", str(fence)],
+                   # the service itself took 65-80 s to listen on this 2-core host under other sessions' load
+                   ready_timeout_s=150.0) as s:
         yield s
 
 

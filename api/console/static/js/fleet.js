@@ -62,12 +62,15 @@ export class Fleet {
       button.addEventListener("click", () => this.command(button.dataset.command, button.dataset.scope)));
   }
 
-  connect() {
-    const ws = new WebSocket(telemetryUrl(TELEMETRY_RATE_HZ));
+  // early: a socket opened while the page was still asking who the officer is, with the messages
+  // it has received meanwhile ({data, receivedAt}); the newest is drawn at once
+  connect(early = null) {
+    if (early && early.socket.readyState > WebSocket.OPEN) early = null; // closed meanwhile: open anew
+    const ws = early ? early.socket : new WebSocket(telemetryUrl(TELEMETRY_RATE_HZ));
     this.ws = ws;
     ws.onopen = () => { this.retryMs = 500; this.onLink(true, "live"); };
-    ws.onmessage = (event) => {
-      const receivedAt = performance.now();
+    if (early && ws.readyState === WebSocket.OPEN) ws.onopen();
+    ws.onmessage = (event, receivedAt = performance.now()) => {
       stats.messages += 1;
       this.pending = JSON.parse(event.data);
       if (!this.pendingAt) this.pendingAt = receivedAt;
@@ -76,6 +79,7 @@ export class Fleet {
         requestAnimationFrame(() => this.draw());
       }
     };
+    if (early) early.received.forEach((m) => ws.onmessage({ data: m.data }, m.receivedAt));
     ws.onclose = (event) => {
       if (this.closed) return;
       if (event.code === 4401 || event.code === 1008) {

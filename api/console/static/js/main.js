@@ -1,8 +1,8 @@
 // The console's entry: log in with a token, then the map, the live fleet, missions and alerts.
 
-import { api, setToken, token } from "./api.js";
+import { api, setToken, telemetryUrl, token } from "./api.js";
 import { AlertLog, confirmDialog, refreshAudit, toast } from "./alerts.js";
-import { Fleet, stats } from "./fleet.js";
+import { Fleet, stats, TELEMETRY_RATE_HZ } from "./fleet.js";
 import { createMap, DrawTool, loadBase } from "./map.js";
 import { Missions } from "./missions.js";
 
@@ -20,11 +20,23 @@ function logout(message) {
   location.reload();
 }
 
+// The telemetry socket opens beside the whoami request instead of after it (one round trip less
+// to the first fleet frame); what it receives meanwhile is kept for the fleet.
+function openEarlySocket() {
+  const early = { socket: new WebSocket(telemetryUrl(TELEMETRY_RATE_HZ)), received: [] };
+  early.socket.onmessage = (event) => {
+    early.received = [{ data: event.data, receivedAt: performance.now() }]; // only the newest frame matters
+  };
+  return early;
+}
+
 async function start() {
   let who;
+  const early = openEarlySocket();
   try {
     who = await api("/console/whoami");
   } catch (err) {
+    early.socket.close();
     setToken(null);
     showLogin(err.status === 401 ? `the token was refused: ${err.message}` : err.message);
     return;
@@ -59,7 +71,7 @@ async function start() {
       if (fatal) logout(text);
     },
   });
-  fleet.connect();
+  fleet.connect(early);
   missions.startPolling();
   window.uavcConsole = { stats, ready: true, view, fleet, missions, draw, who };
 }
