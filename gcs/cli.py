@@ -66,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="filter: the consensus law through the D-CBF safety filter; mpc: the event-triggered "
                         "DCBF-MPC plans each UAV, the filter guarding it")
     p.add_argument("--map", help="GeoJSON obstacle map (Points with radius_m, Polygons) for the safety filter")
-    p.add_argument("--tlog", help="record all MAVLink traffic to this .tlog file")
+    p.add_argument("--tlog", help="record all MAVLink traffic to this .tlog file (--network: each one's tlog=)")
     p.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for the vehicles")
 
 
