@@ -163,13 +163,13 @@ _QGC_FRAME = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_A
 QGC_ALTITUDE_MODE_RELATIVE = 1  # QGC's AltitudeMode: above home
 
 
-def mission_fence_ne(plan: MissionPlan, margin_m: float) -> np.ndarray:
-    """The inclusion rectangle (fleet frame, north/east) around every leg and every home of the plan,
-    margin_m to spare: the fence the mission uploads, less where the vehicles stood at the upload
-    (known only then)."""
+def mission_fence_ne(plan: MissionPlan, margin_m: float, also_ne=()) -> np.ndarray:
+    """The inclusion rectangle (fleet frame, north/east) around every leg and every home of the plan
+    and the points also_ne (where the vehicles stand when it is uploaded), margin_m to spare."""
     from gcs.geofence import fence_polygon
 
-    return fence_polygon(np.vstack([leg.points_ne() for leg in plan.legs]), margin_m)
+    extra = [np.asarray(p, dtype=float)[:2].reshape(1, 2) for p in also_ne]
+    return fence_polygon(np.vstack([leg.points_ne() for leg in plan.legs] + extra), margin_m)
 
 
 def qgc_plan(leg: VehicleLeg, frame: FleetFrame, home: tuple[float, float, float] | None = None,

@@ -23,11 +23,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.errors import GcsError
 from gcs.frames import FleetFrame
-from gcs.geofence import fence_polygon
 from gcs.ground_control import GroundControl, rtl_layer_m
 from gcs.upload_checks import distance_m
 
-from .plan import MissionPlan, VehicleLeg
+from .plan import MissionPlan, VehicleLeg, mission_fence_ne
 
 M = mavlink
 log = logging.getLogger("mission")
@@ -58,9 +57,7 @@ class VehicleSetup:
 
     def build_fence(self, current_ne: dict[int, np.ndarray]) -> np.ndarray:
         """The fence polygon (fleet frame) around every leg, every home and where each vehicle is now."""
-        pts = [leg.points_ne() for leg in self.plan.legs] + [np.asarray(p, dtype=float)[:2].reshape(1, 2)
-                                                              for p in current_ne.values()]
-        self.fence_ne = fence_polygon(np.vstack(pts), FENCE_MARGIN_M)
+        self.fence_ne = mission_fence_ne(self.plan, FENCE_MARGIN_M, current_ne.values())
         return self.fence_ne
 
     def extent_m(self, sysid: int) -> float:
