@@ -182,6 +182,33 @@ def test_dust_survey_drawn_on_the_map_flies_and_shows_its_heat_map(stack, page):
     stack.wait_idle(c, 120)
 
 
+def test_water_sites_from_a_csv_then_aborted_from_the_list(stack, page, tmp_path):
+    sites = [(1, -20.0, 10.0), (2, -30.0, 25.0)]
+    csv = tmp_path / "sites.csv"
+    csv.write_text("id,lat,lon\n" + "".join(f"{i},{stack.lonlat(n, e)[1]},{stack.lonlat(n, e)[0]}\n"
+                                            for i, n, e in sites))
+    _login(page, stack, stack.commander)
+    page.click("[data-tab=missions]")
+    page.select_option("#m-type", "water_sampling")
+    assert page.input_value("#m-altitude") == "5"
+    page.set_input_files("#m-sites-csv", str(csv))
+    page.wait_for_function("document.querySelector('#draw-state').textContent === '2 sites from the CSV'")
+    page.fill("#m-vehicles", "1")
+    page.click("#m-submit")
+    page.wait_for_selector(".mission[data-mission] .abort")
+    mission_id = int(page.get_attribute(".mission[data-mission]", "data-mission"))
+    c = stack.client(stack.commander)
+    spec = c.get(f"/missions/{mission_id}").json()["spec"]
+    assert [f["properties"]["id"] for f in spec["sites"]["features"]] == [1, 2]
+    assert spec["type"] == "water_sampling" and spec["altitude_m"] == 5
+    page.click(f".mission[data-mission=\"{mission_id}\"] .abort")
+    assert page.inner_text("#confirm-text") == f"abort mission {mission_id}?"
+    page.click("#confirm-yes")
+    page.wait_for_selector(f".mission[data-mission=\"{mission_id}\"][data-status=aborted]")
+    assert c.get(f"/missions/{mission_id}").json()["status"] == "aborted"
+    stack.wait_idle(c, 120)
+
+
 def test_rtl_all_from_the_console_brings_every_vehicle_home(stack, page):
     c = stack.client(stack.commander)
     r = c.post("/fleet/commands", json={"action": "takeoff", "vehicles": [1, 2, 3], "altitude_m": 12})
