@@ -269,3 +269,12 @@ def test_up_networks_and_serve_network_flags():
     add_serve_arguments(serve)
     with pytest.raises(SystemExit):  # argparse says what is wrong with the spec and exits 2
         serve.parse_args(["--network", "b=udpin://0.0.0.0:14551,sysid_offset=lots"])
+
+
+def test_a_second_emulator_continues_the_first_ones_spawn_grid():
+    from autopilot_sim.world import World
+
+    first, _ = World().spawn_positions(12)
+    second, _ = World().spawn_positions(3, first_slot=12)
+    assert second.tolist() == World().spawn_positions(15)[0][12:].tolist()
+    assert min(float(abs(a - b).sum()) for a in first for b in second) > 3.9  # nobody stands on anybody
