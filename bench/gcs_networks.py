@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot_sim.ports import api_port, free_port_plan
+from autopilot_sim.ports import api_port, free_local_port_plan, free_port_plan
 from bench.api_stack import EmulatorProcess
 
 SPACING_M = 5.0
@@ -30,17 +30,23 @@ GAP_M = 10.0  # between two networks' formations
 SETUP_COMMAND_TIMEOUT_S = 1.0
 
 
-def _disjoint_port_plans(n: int, k: int) -> list[tuple[int, int]]:
-    """k (api_port_base, gcs_port) plans whose ports do not overlap (each is free on its own)."""
-    plans: list[tuple[int, int]] = []
+def _disjoint_port_plans(n: int, k: int) -> list[tuple[int, int, int, int]]:
+    """k (api_port_base, gcs_port, gcs_local_base, api_local_base) plans, no port in two of them.
+
+    The vehicles' local ports are given, not left to the kernel: an ephemeral port can be another
+    emulator's API remote port, and the vehicle holding it then forwards that emulator's traffic to
+    its own GCS link (seen in a 2 x 200 run as hundreds of frames from foreign senders)."""
+    plans: list[tuple[int, int, int, int]] = []
     used: set[int] = set()
     while len(plans) < k:
         base, gcs = free_port_plan(n)
-        ports = {api_port(i, base) for i in range(n)} | {gcs}
-        if ports & used:
+        local_gcs, local_api = free_local_port_plan(n)
+        ports = ({api_port(i, base) for i in range(n)} | {gcs} | set(range(local_gcs, local_gcs + n))
+                 | set(range(local_api, local_api + n)))
+        if len(ports) < 3 * n + 1 or ports & used:
             continue
         used |= ports
-        plans.append((base, gcs))
+        plans.append((base, gcs, local_gcs, local_api))
     return plans
 
 
@@ -177,9 +183,10 @@ def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: floa
         world.write_text(json.dumps({}))  # no obstacles, no intruders: the grid scene's world
         sims = []
         try:
-            for k, (base, gcs_port) in enumerate(_disjoint_port_plans(n, networks)):
+            for k, (base, gcs_port, local_gcs, local_api) in enumerate(_disjoint_port_plans(n, networks)):
                 sim = EmulatorProcess(n, 1.0, gcs_port, base, Path(tmp) / f"emulator{k}.log", world,
-                                      extra_args=["--spawn-slot-base", str(k * n)])
+                                      extra_args=["--spawn-slot-base", str(k * n),
+                                                  "--local-port-base", f"{local_gcs},{local_api}"])
                 sim.start()
                 sims.append(sim)
             t0 = time.monotonic()
