@@ -125,6 +125,15 @@ class MissionService:
             return [self._ack(peer, target, M.MAV_MISSION_UNSUPPORTED, mtype)]
         if msg.count > MAX_ITEMS:
             return [self._ack(peer, target, M.MAV_MISSION_NO_SPACE, mtype)]
+        up = self.upload
+        if up is not None:
+            if not up.items:  # PX4: "looks like our MISSION_REQUEST was lost": ask for item 0 again
+                up.last_rx_s = now_s
+                return [self._request(up, now_s)]
+            # A count in the middle of a transfer (a late copy, or another GCS): PX4 refuses it and keeps
+            # the transfer it has.
+            self.vehicle._say(M.MAV_SEVERITY_CRITICAL, "WPM: REJ. CMD: Busy")
+            return [self._ack(peer, target, M.MAV_MISSION_ERROR, mtype)]
         self._last_completed = None
         if msg.count == 0:
             self.upload = None

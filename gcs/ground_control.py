@@ -48,11 +48,14 @@ ARM_SETTLE_S = 10.0  # how long an arm refused "for now" is retried
 # than a radio link's round trip (0-100 ms of jitter each way here, PX4 SITL answers within a
 # frame); a late answer still completes the exchange, and resends are idempotent on PX4.
 EXCHANGE_TIMEOUT_S = 0.35
-# Each mission item asked for goes out twice: the autopilot takes the one it asked for and ignores a
-# copy (PX4 compares the sequence number; a copy of the last item after its ACK is acknowledged again),
-# so on a lossy link an item's round trip fails only when both copies are lost, and a transfer is one
-# request and answer per item, each waiting out PX4's 0.25 s re-request timer when it fails.
-ITEM_COPIES = 2
+# Mission uploads on a lossy, reordering link. PX4 takes only the item it asked for and re-asks after
+# 0.25 s of silence; it answers a count that arrives after item 0 ("WPM: REJ. CMD: Busy"), and an item
+# that arrives after the transfer ended ("IGN MISSION_ITEM: No transfer"), with MAV_MISSION_ERROR and a
+# critical STATUSTEXT, and the first of those ends the upload. So no copy is ever in flight behind the
+# one PX4 acts on: an item goes out at most once per ITEM_GUARD_S (longer than a one-way trip), item 0
+# waits until a resent count has landed, and a silence resends only the count (no request yet) or the
+# last item (PX4 acknowledges that one again); any other item PX4 asks for again itself.
+ITEM_GUARD_S = 0.15
 EXCHANGE_ATTEMPTS = 15
 
 
@@ -455,11 +458,31 @@ class GroundControl:
         def for_us(m) -> bool:
             return getattr(m, "mission_type", 0) == mission_type and m.target_system in (0, 255)
 
-        last = M.MAVLink_mission_count_message(sysid, 1, len(items), mission_type)
+        count = M.MAVLink_mission_count_message(sysid, 1, len(items), mission_type)
+        loop = asyncio.get_running_loop()
+        sent_at: dict[int, float] = {}
+        count_sent_at = -math.inf
+        pending: list[asyncio.TimerHandle] = []
         last_seq = -1
         retries = 0
+
+        def send_item(seq: int) -> None:
+            if seq == 0 and (wait := count_sent_at + ITEM_GUARD_S - loop.time()) > 0:
+                # A count still in flight must reach PX4 before item 0: after it, PX4 answers a count
+                # with an error ("Busy") that ends the upload.
+                pending.append(loop.call_later(wait, send_item, 0))
+                return
+            if loop.time() - sent_at.get(seq, -math.inf) >= ITEM_GUARD_S:
+                sent_at[seq] = loop.time()
+                self.send(sysid, items[seq].wire(seq, sysid, mission_type))
+
+        def send_count() -> None:
+            nonlocal count_sent_at
+            count_sent_at = loop.time()
+            self.send(sysid, count)
+
         fut = self.expect(sysid, request_types, for_us)
-        self.send(sysid, last)
+        send_count()
         try:
             while True:
                 try:
@@ -469,7 +492,10 @@ class GroundControl:
                     if retries > self.mission_retries:
                         raise MissionTransferError(sysid, "upload", None) from None
                     fut = self.expect(sysid, request_types, for_us)
-                    self.send(sysid, last)
+                    if last_seq < 0:
+                        send_count()
+                    elif last_seq == len(items) - 1:
+                        send_item(last_seq)  # its ACK may be lost: PX4 acknowledges the last item again
                     continue
                 fut = self.expect(sysid, request_types, for_us)
                 if msg.get_type() == "MISSION_ACK":
@@ -491,13 +517,11 @@ class GroundControl:
                     continue
                 retries = 0
                 last_seq = msg.seq
-                last = items[msg.seq].wire(msg.seq, sysid, mission_type)
-                # Not the item before last: were its copy delayed past the last item's round trip, PX4
-                # would find it with no transfer open and answer an error and a critical STATUSTEXT.
-                for _ in range(1 if msg.seq == len(items) - 2 else ITEM_COPIES):
-                    self.send(sysid, last)
+                send_item(msg.seq)
         finally:
             fut.cancel()
+            for timer in pending:
+                timer.cancel()
 
     async def upload_fence(self, sysid: int, vertices_lat_lon: list[tuple[float, float]],
                            max_distance_m: float | None = None) -> None:

@@ -206,11 +206,18 @@ class MissionExecutor:
         self.watchdog.watch(leg.sysid, self._targets(items), leg.speed_mps, here)
         self._site_items[leg.sysid] = {k for k, it in enumerate(items) if it.command == M.MAV_CMD_NAV_LOITER_TIME}
         await self._accepted_by_autopilot(leg.sysid, len(items))
+        v = self.gcs.vehicle(leg.sysid)
+        if not v.in_air and not v.armed:
+            # On the ground and disarmed, Mission mode starts nothing: PX4 takes off on its mission when
+            # it is armed in it. Switching now leaves one exchange (the arm) after every vehicle is ready.
+            await self.gcs.set_mode(leg.sysid, "MISSION")
 
     async def _start(self, leg: VehicleLeg) -> None:
-        if not self.gcs.vehicle(leg.sysid).armed:
+        v = self.gcs.vehicle(leg.sysid)
+        if not v.armed:
             await self.gcs.arm(leg.sysid)
-        await self.gcs.set_mode(leg.sysid, "MISSION")
+        if v.mode != "MISSION":
+            await self.gcs.set_mode(leg.sysid, "MISSION")
 
     async def _until_slow(self, sysid: int, speed_mps: float = 0.5, timeout_s: float = 10.0) -> None:
         """Until the vehicle has nearly stopped (HOLD brakes it), at most timeout_s of vehicle time."""
@@ -247,6 +254,13 @@ class MissionExecutor:
                 except GcsError as exc:  # PX4 refuses "not landed": it has left the ground, bring it home
                     problems[s] = str(exc)
                     return False
+            if v.mode == "MISSION":
+                # Switched there before the start failed: out of it, so that arming it later (from a
+                # radio, say) does not launch the mission that was not started.
+                try:
+                    await self.gcs.set_mode(s, "HOLD")
+                except GcsError as exc:
+                    log.warning("vehicle %d: left in Mission mode on the ground (%s)", s, exc)
             return True
 
         grounded = await asyncio.gather(*(settle(s) for s in ids))

@@ -92,7 +92,9 @@ class VehicleSetup:
         if s not in self.owner_fences:
             self.owner_fences[s] = await self.gcs.download_mission(s, M.MAV_MISSION_TYPE_FENCE)
         v = self.gcs.vehicle(s)
-        if not v.in_air and not (v.mission_total == 0 and v.mission_state == M.MISSION_STATE_NO_MISSION):
+        # MISSION_CURRENT's total is UINT16_MAX when no mission is stored (a refused one still counts).
+        stores_none = v.mission_state == M.MISSION_STATE_NO_MISSION and v.mission_total in (0, 0xFFFF)
+        if not v.in_air and not stores_none:
             # PX4 re-checks the stored mission against every new fence: a last mission outside this
             # mission's fence would be reported as a violation. On the ground it is of no use. (A
             # vehicle that reports no mission has none to clear: one transfer fewer on a slow link.)

@@ -114,6 +114,26 @@ def test_mission_service_requests_each_item_retries_and_gives_up():
     assert fleet.vehicles[0].mission_items == []  # nothing half-stored
 
 
+def test_a_count_again_is_taken_only_before_item_0_as_px4_does():
+    """PX4: a count while no item has come means our request was lost (ask for item 0 again); after
+    item 0 it is refused with an error and a critical text, and the transfer goes on."""
+    fleet = Fleet(FleetConfig(vehicles=1))
+    v = fleet.vehicles[0]
+    svc = MissionService(v)
+    svc.on_count(_count(3), "peer", (255, 190), 0.0)
+    again = svc.on_count(_count(3), "peer", (255, 190), 0.1)
+    assert [(msg.get_type(), msg.seq) for _p, msg in again] == [("MISSION_REQUEST_INT", 0)]
+    assert svc.on_item(_item_msg(0), "peer", (255, 190), 0.2, is_int=True)[0][1].seq == 1
+    busy = svc.on_count(_count(3), "peer", (255, 190), 0.3)
+    assert [(msg.get_type(), msg.type) for _p, msg in busy] == [("MISSION_ACK", m.MAV_MISSION_ERROR)]
+    assert any("Busy" in str(ev[2]) for ev in v.events if ev[0] == "statustext")
+    assert svc.on_item(_item_msg(1), "peer", (255, 190), 0.4, is_int=True)[0][1].seq == 2  # still going
+    assert svc.on_item(_item_msg(3), "peer", (255, 190), 0.5, is_int=True) == []  # out of sequence: ignored
+    done = svc.on_item(_item_msg(2), "peer", (255, 190), 0.6, is_int=True)
+    assert done[0][1].get_type() == "MISSION_ACK" and done[0][1].type == m.MAV_MISSION_ACCEPTED
+    assert len(v.mission_items) == 3
+
+
 def test_mission_service_stores_a_complete_upload_and_serves_it_back():
     fleet = Fleet(FleetConfig(vehicles=1))
     v = fleet.vehicles[0]
