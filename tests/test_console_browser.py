@@ -133,6 +133,25 @@ def test_observer_sees_everything_and_commands_nothing(stack, page):
     assert status == 403
 
 
+def test_an_alert_appears_as_a_toast_and_in_the_log(stack, page):
+    from pymavlink import mavutil
+
+    _login(page, stack, stack.observer)
+    # a system outside the allow-list (1-5) speaking on the GCS port: the service drops it and alerts
+    rogue = mavutil.mavlink_connection(f"udpout:127.0.0.1:{stack.service.gcs_port}", source_system=42)
+    try:
+        for _ in range(3):
+            rogue.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+        page.wait_for_selector(".toast", timeout=15000)
+    finally:
+        rogue.close()
+    toast = page.inner_text(".toast")
+    assert toast.startswith("mavlink_not_allowed (vehicle 42): system 42 sent HEARTBEAT"), toast
+    page.click("[data-tab=alerts]")
+    assert "system 42" in page.inner_text("#alert-log li")
+    assert page.inner_text("#alert-count") == "(1)"
+
+
 def test_dust_survey_drawn_on_the_map_flies_and_shows_its_heat_map(stack, page):
     _login(page, stack, stack.commander)
     page.click("[data-tab=missions]")
