@@ -4,6 +4,7 @@ mapping at the link, per-network allow-lists and bindings, and the --network spe
 from __future__ import annotations
 
 import asyncio
+import json
 import socket
 
 import httpx
@@ -216,6 +217,13 @@ def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp
             assert sorted(vehicles) == [1, 2, 3, 4, 5, 101, 102, 103, 104, 105]
             assert (vehicles[1]["link"], vehicles[1]["network_sysid"]) == ("link0", 1)
             assert (vehicles[101]["link"], vehicles[101]["network_sysid"]) == ("b", 1)
+            from websockets.sync.client import connect
+
+            ws_url = service.url.replace("http", "ws") + f"/api/v1/telemetry?token={token}&rate_hz=5"
+            with connect(ws_url) as ws:
+                frame = json.loads(ws.recv(timeout=10))
+            assert {(v["sysid"], v["network_sysid"]) for v in frame["vehicles"] if v["sysid"] % 100 == 1} == {
+                (1, 1), (101, 1)}  # the WebSocket names them as the API does
 
             # One mission over both networks: vehicle 1 of each.
             home = world_home()
