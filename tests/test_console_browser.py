@@ -20,7 +20,7 @@ import pytest
 
 from bench import browser
 
-from .stack import run_stack, wait_until, world_home
+from .stack import officer_token, run_stack, wait_until, world_home
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(400)]
 if browser.missing():
@@ -150,6 +150,16 @@ def test_an_alert_appears_as_a_toast_and_in_the_log(stack, page):
     page.click("[data-tab=alerts]")
     assert "system 42" in page.inner_text("#alert-log li")
     assert page.inner_text("#alert-count") == "(1)"
+
+
+def test_a_token_revoked_while_the_console_is_open_logs_it_out(stack, page):
+    token = officer_token(stack.service.db_url, "carol", "observer")
+    _login(page, stack, token)
+    r = stack.client(stack.commander).post("/officers/carol/revoke")
+    assert r.status_code == 200, r.text
+    page.wait_for_selector("#login-form", state="visible", timeout=15000)
+    assert "token refused" in page.inner_text("#login-error"), page.inner_text("#login-error")
+    assert page.evaluate("() => sessionStorage.getItem('uavc.token')") is None
 
 
 def test_dust_survey_drawn_on_the_map_flies_and_shows_its_heat_map(stack, page):
