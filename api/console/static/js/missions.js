@@ -6,8 +6,9 @@ import { api, imageUrl } from "./api.js";
 import { parseSitesCsv, sitesCollection } from "./map.js";
 
 const ACTIVE = new Set(["queued", "planning", "flying", "evaluating"]);
-// GB 3838 classes; 劣V is water beyond the class V limits (mission/water_eval.py)
-const WATER_CLASS_COLOURS = { I: "#1565c0", II: "#2e7d32", III: "#f9a825", IV: "#ef6c00", V: "#c62828", "劣V": "#4a148c" };
+// GB 3838 classes; worse_than_V (劣V) is water beyond the class V limits (mission/water_eval.class_name)
+const WATER_CLASS_COLOURS = { I: "#1565c0", II: "#2e7d32", III: "#f9a825", IV: "#ef6c00", V: "#c62828",
+  worse_than_V: "#4a148c" };
 const LIST_REFRESH_MS = 2000;
 
 // PM2.5 colour scale: blue (low) -> yellow -> red (high), over the survey's own range
