@@ -232,8 +232,8 @@ def test_two_emulators_on_two_networks_fly_one_mission_and_one_group_command(tmp
                 lat, lon, _ = pymap3d.ned2geodetic(north_m, east_m, 0.0, *home)
                 return [float(lon), float(lat)]
 
-            ring = [lonlat(n, e) for n, e in ((-60, 0), (-60, 40), (0, 40), (0, 0), (-60, 0))]  # clear of obstacles
-            r = c.post("/missions", json={"type": "dust_monitoring", "vehicles": [1, 101], "altitude_m": 20,
+            ring = [lonlat(n, e) for n, e in ((-40, 0), (-40, 30), (0, 30), (0, 0), (-40, 0))]  # clear of obstacles
+            r = c.post("/missions", json={"type": "dust_monitoring", "vehicles": [1, 101], "altitude_m": 12,
                                           "speed_mps": 10, "spacing_m": 20, "phase": "before",
                                           "area": {"type": "Polygon", "coordinates": [ring]}})
             assert r.status_code == 201, r.text
