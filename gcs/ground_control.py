@@ -32,6 +32,7 @@ from .networks import NetworkSpec, read_signing_key
 from .parameters import AUTOPILOT, Parameters
 from .px4 import mode_numbers
 from .state import FleetState, VehicleState
+from .stream_watch import StreamWatch
 from .tlog import TlogWriter
 from .trust import SenderTrust
 from .upload_checks import check_items
@@ -132,6 +133,7 @@ class GroundControl:
         self.mission_timeout_s = EXCHANGE_TIMEOUT_S
         self.mission_retries = EXCHANGE_ATTEMPTS - 1
         self.params = Parameters(self)
+        self.streams = StreamWatch()  # position streams switched off by a peer are asked for again
 
     def now(self) -> float:
         if self._clock is not None:
@@ -165,6 +167,8 @@ class GroundControl:
             self._tlogs.append(link.tlog)
         self.links.append(link)
         self._tasks.append(asyncio.create_task(self._heartbeats(link)))
+        if len(self.links) == 1:
+            self._tasks.append(asyncio.create_task(self._repair_streams()))
         return link
 
     async def add_network(self, spec: NetworkSpec, signing_key: bytes | None = None) -> MavlinkLink:
@@ -210,6 +214,21 @@ class GroundControl:
                 link.tlog.flush()
             await asyncio.sleep(1.0 / link.heartbeat_hz)
 
+    async def _repair_streams(self) -> None:
+        while True:
+            await asyncio.sleep(1.0)
+            for vehicle, msgid, hz in self.streams.due(self.now()):
+                log.warning("vehicle %d: message %d stopped while its heartbeat goes on (a SET_MESSAGE_INTERVAL "
+                            "from another peer?): asking for it again at %.0f Hz", vehicle, msgid, hz)
+                self._tasks.append(asyncio.create_task(self._ask_stream(vehicle, msgid, hz)))
+            self._tasks = [t for t in self._tasks if not t.done()]
+
+    async def _ask_stream(self, vehicle: int, msgid: int, hz: float) -> None:
+        try:
+            await self.set_message_rate(vehicle, msgid, hz)
+        except GcsError as exc:
+            log.warning("vehicle %d: message %d not asked for again (%s)", vehicle, msgid, exc)
+
     def _on_message(self, link: MavlinkLink, msg, addr) -> bool:
         """One parsed frame from a link; False if it was dropped (counted in self.trust.dropped):
         from a sender not believed for its system id, or with implausible values."""
@@ -219,6 +238,8 @@ class GroundControl:
         if problem is not None:
             self.trust.drop(problem, msg, link.name)
             return False
+        if msg.get_srcComponent() == AUTOPILOT:
+            self.streams.observe(link.sysid_offset + msg.get_srcSystem(), msg.get_type(), self.now())
         if not self._waiters:
             return True
         sysid, kind, compid = msg.get_srcSystem(), msg.get_type(), msg.get_srcComponent()
