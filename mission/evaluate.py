@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from shapely.geometry import Polygon
 
-from . import dust_eval, geo, patrol_eval, render, water_eval
+from . import dust_eval, geo, patrol_eval, water_eval
 from .errors import MissionError
 from .plan import MissionPlan
 
@@ -53,6 +53,8 @@ def _survey(plan: MissionPlan, spec: Mapping, samples: Samples):
 
 def evaluate_dust(plan: MissionPlan, spec: Mapping, samples: Samples,
                   before: tuple[Mapping, MissionPlan, Samples] | None = None) -> Evaluation:
+    from . import render  # matplotlib: imported where a map is drawn, not by every importer
+
     survey = _survey(plan, spec, samples)
     frame = plan.frame
     result = {"type": "dust_monitoring", "phase": spec.get("phase", "before"), "survey": survey.to_dict()}
@@ -133,6 +135,8 @@ def evaluate_watershed_samples(name: str, missions: Sequence[tuple[int, str, str
 
 
 def evaluate_patrol(plan: MissionPlan, spec: Mapping, samples: Samples) -> Evaluation:
+    from . import render  # matplotlib: imported where a map is drawn, not by every importer
+
     track = _select(samples, "TRACK")
     if len(track["time_s"]) < 2:
         raise MissionError("no track was recorded")
