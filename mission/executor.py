@@ -34,7 +34,7 @@ from gcs.frames import FleetFrame
 from gcs.ground_control import GroundControl, MissionItem
 
 from .errors import MissionError
-from .log_recovery import LiveReadings, fetch_flight_log, missing_pm25, missing_water_samples
+from .log_recovery import LiveReadings, fetch_flight_log, missing_pm25, missing_water_samples, work_path_test
 from .plan import REL_ALT, MissionPlan, VehicleLeg
 from .preflight import PAYLOAD, VehicleSetup
 from .watchdog import Alarm, ItemTarget, ProgressWatchdog
@@ -416,7 +416,8 @@ class MissionExecutor:
             return  # every site of the leg is stored already
         readings = await fetch_flight_log(self.gcs, s, PAYLOAD)
         if self.plan.kind == "dust_monitoring":
-            found = missing_pm25(readings, self._live_pm25[s])
+            on_path = work_path_test(leg.waypoints_ne, leg.work_alt_m, (float(origin[0]), float(origin[1])))
+            found = missing_pm25(readings, self._live_pm25[s], on_path)
             for t, r in found:
                 self.recorder.sample(SampleRecord(s, t, "PM25", float(r.value), *map(float, origin + r.ned)))
         else:

@@ -5,12 +5,13 @@ with the same time, its name and the vehicle's local position when it was taken.
 mission the log of the vehicle's flight is fetched (gcs.log_download) and:
 
   - PM2.5: every reading the live stream missed, inside the span of the live readings that
-    counted as survey work, is added with its logged position;
+    counted as survey work or logged on the work path (at work altitude), is added with its
+    logged position;
   - water: every site of the vehicle's leg that has no complete live sample is taken from the
     log (SITE and the five indicators share one time_boot_ms), nearest the site if the payload
     sampled it twice.
 
-Choosing what to add (`missing_pm25`, `missing_water_samples`) is pure; only `fetch_flight_log`
+Choosing what to add (`missing_pm25`, `work_path_test`, `missing_water_samples`) is pure; only `fetch_flight_log`
 talks to the vehicle.
 """
 
@@ -18,8 +19,10 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from gcs.errors import GcsError
 from gcs.ground_control import GroundControl
@@ -73,14 +76,39 @@ async def fetch_flight_log(gcs: GroundControl, sysid: int, component: int,
     return unpack_readings(data)
 
 
-def missing_pm25(readings: Iterable[LoggedReading], live: LiveReadings) -> list[tuple[float, LoggedReading]]:
-    """(mission time, reading) of each logged PM2.5 reading the live stream lost within its span."""
+def missing_pm25(readings: Iterable[LoggedReading], live: LiveReadings,
+                 on_work_path: Callable[[tuple[float, float, float]], bool] | None = None
+                 ) -> list[tuple[float, LoggedReading]]:
+    """(mission time, reading) of each logged PM2.5 reading the live stream lost: within the span of
+    the live readings, and (on_work_path, given the logged local NED) before or after it where the
+    vehicle was on its work path, whose first and last live readings the link may have lost too."""
     if not live.times:
         return []
     first, last = min(live.times), max(live.times)
     t_first = live.times[first]
     return [(t_first + (r.boot_ms - first) / 1000.0, r) for r in readings
-            if r.name == "PM25" and r.boot_ms not in live.times and first <= r.boot_ms <= last]
+            if r.name == "PM25" and r.boot_ms not in live.times
+            and (first <= r.boot_ms <= last or (on_work_path is not None and on_work_path(r.ned)))]
+
+
+def work_path_test(path_ne, work_alt_m: float, origin_ne: tuple[float, float], horizontal_m: float = 5.0,
+                   vertical_m: float = 1.5) -> Callable[[tuple[float, float, float]], bool]:
+    """Whether a local NED position (the vehicle's origin at origin_ne in the fleet frame, altitude
+    above it) lies on the work path: within horizontal_m of the polyline path_ne (fleet frame) and
+    vertical_m of the work altitude."""
+    pts = np.asarray(path_ne, dtype=float).reshape(-1, 2)
+    a, b = (pts[:-1], pts[1:]) if len(pts) > 1 else (pts, pts)
+    ab = b - a
+    length2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+
+    def on(ned: tuple[float, float, float]) -> bool:
+        if not len(pts) or abs(-ned[2] - work_alt_m) > vertical_m:
+            return False
+        p = np.array([origin_ne[0] + ned[0], origin_ne[1] + ned[1]])
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / length2, 0.0, 1.0)
+        return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1))) <= horizontal_m
+
+    return on
 
 
 def logged_water_samples(readings: Iterable[LoggedReading]) -> list[LoggedSample]:

@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as m
 from autopilot_sim.payload import COMPID, PayloadComponent
 from autopilot_sim.world import World
 from gcs.log_download import CHUNK, READING_RECORD, LoggedReading, fetch_log, list_logs, unpack_readings
-from mission.log_recovery import LiveReadings, logged_water_samples, missing_pm25, missing_water_samples
+from mission.log_recovery import LiveReadings, logged_water_samples, missing_pm25, missing_water_samples, work_path_test
 from mission.water_eval import INDICATORS
 
 from .test_payload_component import WORLD
@@ -158,3 +158,21 @@ def test_pm25_readings_lost_live_are_taken_from_the_log_within_the_live_span():
     found = missing_pm25(records, live)
     assert [r.boot_ms for _t, r in found] == [records[k].boot_ms for k in (4, 6, 7, 8, 10, 11, 12, 13)]
     assert found[0][0] == pytest.approx(101.0)  # on the live readings' clock
+
+
+def test_readings_on_the_work_path_beyond_the_live_span_are_taken_too():
+    """The link may lose the survey's first and last live readings: a logged reading outside their
+    span counts when it was taken on the work path at work altitude, and only then."""
+    on = work_path_test([[10.0, 0.0], [10.0, 100.0]], 20.0, (5.0, 0.0))  # the vehicle's origin at north 5
+    assert on((5.0, 50.0, -20.0)) and on((8.0, 0.5, -21.0))  # on the lane (fleet north 10, 13)
+    assert not on((5.0, 50.0, -24.0))  # above it, on a transit layer
+    assert not on((5.0, 120.0, -20.0)) and not on((-10.0, 50.0, -20.0))  # off its ends, beside it
+    logged = [LoggedReading(1000 * k, "PM25", 40.0 + k, (5.0, 10.0 * k, -20.0 if k < 8 else -30.0))
+              for k in range(10)]
+    live = LiveReadings()
+    live.add(3000, 3.0)
+    live.add(5000, 5.0)
+    within = [r.boot_ms for _t, r in missing_pm25(logged, live)]
+    assert within == [4000]
+    wider = [r.boot_ms for _t, r in missing_pm25(logged, live, on)]
+    assert wider == [0, 1000, 2000, 4000, 6000, 7000]  # 8000 and 9000 were climbing away at 30 m
