@@ -8,6 +8,8 @@ VEHICLES ?= 5
 SPEEDUP ?= 1
 # `make run SIGNING_KEY=~/.uavcluster/signing.key`: emulator and service share one MAVLink 2 key.
 SIGNING_KEY ?=
+# pytest-xdist workers for `make test` (TEST_WORKERS=0: one process, as plain pytest)
+TEST_WORKERS ?= 2
 
 .PHONY: run test test-px4 test-docker lint bench-sim clean postgresql-server chromium
 
@@ -33,7 +35,7 @@ lint: $(STAMP)
 
 # The emulator suite; the PX4 SITL tier (tests/px4) is skipped here even where PX4_SITL_BIN is set.
 test: $(KERNEL_STAMP) lint postgresql-server chromium
-	env -u PX4_SITL_BIN $(PY) -m pytest -q --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
+	env -u PX4_SITL_BIN $(PY) -m pytest -q -rs -n $(TEST_WORKERS) --dist loadfile --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no test: failing the run"; exit 1; fi; exit $$rc
 
 # The PX4 SITL tier: real PX4 (SIH) instances; PX4_SITL_BIN is the px4 binary of a px4_sitl_default build.
 test-px4: $(KERNEL_STAMP)
