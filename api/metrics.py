@@ -6,6 +6,7 @@ formation loop flying (ticks, overruns, tick time), labelled by what flies it.""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -36,6 +37,10 @@ class Metrics:
     def track_service(self, svc) -> None:
         """Export the fleet's and the formation loops' state (read at each scrape)."""
         self.registry.register(_FleetState(svc))
+
+    def track_forwarding(self, forwarders: list) -> None:
+        """Export the --forward endpoints' counters (gcs.forwarding; the list fills as they open)."""
+        self.registry.register(_Forwarding(forwarders))
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
@@ -72,6 +77,22 @@ class _MavlinkDrops(Collector):
         for network, n in sorted(counts.items()):
             vehicles.add_metric([network], n)
         yield vehicles
+
+
+class _Forwarding(Collector):
+    """uavc_mavlink_forward_frames_total{forward, kind}: frames a --forward endpoint passed each way, and
+    the ones it dropped (malformed, read-only, unroutable)."""
+
+    def __init__(self, forwarders: list) -> None:
+        self.forwarders = forwarders
+
+    def collect(self):
+        family = CounterMetricFamily("uavc_mavlink_forward_frames", "MAVLink frames of the --forward endpoints",
+                                     labels=["forward", "kind"])
+        for forwarder in self.forwarders:
+            for kind, n in dataclasses.asdict(forwarder.stats).items():
+                family.add_metric([forwarder.name, kind], n)
+        yield family
 
 
 LOOP_TICKS_KEPT = 200  # the tick-time quantiles are over each loop's last ticks

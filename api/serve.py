@@ -47,6 +47,16 @@ def _network(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _forward(text: str):
+    from gcs.errors import LinkError
+    from gcs.forwarding import ForwardSpec
+
+    try:
+        return ForwardSpec.parse(text)
+    except LinkError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     # Every default is None: a flag left out is taken from UAVCLUSTER_<NAME> or UavClusterSettings'
     # default (UavClusterSettings.from_args), so the three sources are merged in one place.
@@ -60,6 +70,13 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]",
                    help="a MAVLink network of its own (repeatable): its vehicles' ids are sysid_offset + their system"
                         " ids; beside it each --connect URL is a network too (offset 0)")
+    p.add_argument("--forward", action="append", type=_forward, default=None, metavar="URL[,network=NAME]",
+                   help="also relay the vehicles' MAVLink to udpout://HOST:PORT or udpin://0.0.0.0:PORT (to every "
+                        "peer that sent there), e.g. for QGroundControl, and its frames to the vehicles (repeatable;"
+                        " one network each, default the first)")
+    p.add_argument("--forward-readonly", action="store_true", default=None,
+                   help="forwarded GCSs may read (heartbeats, parameter and mission reads) but their commands are "
+                        "dropped (still audited)")
     p.add_argument("--time-scale", type=float, default=None,
                    help="vehicle seconds per wall second (match the emulator's --speedup; default 1)")
     p.add_argument("--origin", type=_origin, default=None,
@@ -139,12 +156,18 @@ def _settings(args: argparse.Namespace, obstacle_map: dict | None = None):
     from gcs.networks import networks_from_flags
 
     networks = networks_from_flags(args.connect, getattr(args, "network", None), allowed)  # NetworkError: a ValueError
+    forwards = list(getattr(args, "forward", None) or [])
+    names = [n.name for n in networks] or [f"link{k}" for k in range(len(config.connect))]
+    for forward in forwards:  # checked here so that a typo stops `serve` with its message, not in the lifespan
+        if forward.network is not None and forward.network not in names:
+            raise ValueError(f"--forward {forward}: no network {forward.network!r} (known: {', '.join(names)})")
     return ServiceSettings(db_url=config.db, signing_key=signing_key(config), gcs_urls=list(config.connect),
                            time_scale=config.time_scale, origin=config.origin, obstacle_map=obstacle_map,
                            geofence=fence, allowed_vehicles=allowed, networks=networks,
                            limits=MissionLimits(max_range_m=config.max_range_m),
                            cors_origins=tuple(config.cors_origin), metrics_token=config.metrics_token,
-                           tiles_url=config.tiles)
+                           tiles_url=config.tiles, forwards=forwards,
+                           forward_readonly=bool(getattr(args, "forward_readonly", None)))
 
 
 def signing_key(args) -> bytes | None:

@@ -64,6 +64,8 @@ class ServiceSettings:
     cors_origins: tuple[str, ...] = ()  # browser origins allowed to call the API (none: CORS off)
     metrics_token: str | None = None  # a scrape token that opens /metrics too (Prometheus' bearer_token)
     tiles_url: str | None = None  # an XYZ tile URL the web console draws under its own base map (api/console)
+    forwards: list = field(default_factory=list)  # gcs.forwarding.ForwardSpec each: QGroundControl/MAVProxy endpoints
+    forward_readonly: bool = False  # forwarded GCSs may read but not command (their commands dropped)
 
 
 class Service:
@@ -87,6 +89,8 @@ class Service:
         self.missions = MissionRunner(self, self.audit, self.reads)
         self.fleet = FleetCommands(self)
         self.metrics.track_service(self)  # after missions and fleet: the collector reads both
+        self.forwarders: list = []  # gcs.forwarding.Forwarder each, opened with the links
+        self.metrics.track_forwarding(self.forwarders)
 
     @property
     def running(self):
@@ -107,6 +111,7 @@ class Service:
             await self.gcs.add_network(spec, signing_key=self.settings.signing_key)
         for k, url in enumerate([] if self.settings.networks else self.settings.gcs_urls):
             await self.gcs.connect(url, name=f"link{k}", signing_key=self.settings.signing_key)
+        await self._open_forwards()
         self._param_lists = asyncio.create_task(self._fetch_param_lists())
         await self.missions.start()
 
@@ -116,8 +121,30 @@ class Service:
             self._param_lists.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._param_lists
+        for forwarder in self.forwarders:
+            forwarder.close()
         await self.gcs.close()
         self.engine.dispose()
+
+    async def _open_forwards(self) -> None:
+        """The --forward endpoints, each bridged to its network's links (gcs.forwarding)."""
+        from gcs.forwarding import Forwarder, network_links
+
+        names = [spec.name for spec in self.settings.networks]
+        for spec in self.settings.forwards:
+            forwarder = Forwarder(spec, network_links(self.gcs.links, spec.network, names),
+                                  readonly=self.settings.forward_readonly, on_command=self._audit_forwarded)
+            await forwarder.open()
+            self.forwarders.append(forwarder)
+
+    def _audit_forwarded(self, source: str, vehicle: int, msg, dropped: bool, repeats: int) -> None:
+        """A command a forwarded GCS sent (QGroundControl on a --forward port) in the audit log: who is
+        its source (forward URL and address), vehicle 0 the whole network."""
+        detail = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
+        if repeats > 1:
+            detail["repeats"] = repeats  # a setpoint stream: one entry per second
+        outcome = "dropped: read-only forward" if dropped else "forwarded"
+        self.audit.record(source[:80], f"mavlink.{msg.get_type()}"[:40], f"vehicle/{vehicle}", detail, outcome)
 
     # -- fleet state -------------------------------------------------------------------------------
     def busy(self) -> dict[int, int]:

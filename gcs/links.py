@@ -125,6 +125,8 @@ class MavlinkLink:
     bad_frames: int = 0
     bytes_in: int = 0
     tlog: object | None = None  # a TlogWriter
+    # Called with every believed frame's wire bytes (gcs.forwarding relays them to QGroundControl).
+    frame_listeners: list[Callable[[bytes], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.name = self.name or str(self.url)
@@ -220,7 +222,7 @@ class MavlinkLink:
             return
         if self.url.scheme != "serial" and parser.buf_len():
             # A datagram carries whole frames: a truncated one must not swallow the sender's next.
-            _discard_partial_frame(parser)
+            discard_partial_frame(parser)
             self.bad_frames += 1
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
@@ -243,6 +245,8 @@ class MavlinkLink:
                 self.stats.setdefault((sysid, compid), SequenceStats()).update(msg.get_seq())
                 if self.url.scheme == "udpin":
                     self.peers[sysid] = addr
+                for listener in self.frame_listeners:  # the bytes as received, before the id mapping above
+                    listener(msg.get_msgbuf())
 
     def _address_for(self, sysid: int) -> tuple | None:
         return self.peers.get(sysid) or self.peers.get(0)
@@ -263,18 +267,23 @@ class MavlinkLink:
         else:
             buf = msg.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
+        return self.send_raw(sysid, buf)
+
+    def send_raw(self, sysid: int, frame: bytes) -> bool:
+        """Send a frame packed elsewhere (a forwarded GCS's), byte for byte, to the address vehicle
+        `sysid` was heard from (0: every known peer)."""
         if self.tlog is not None:
-            self.tlog.write(buf)
+            self.tlog.write(frame)
         targets = set(self.peers.values()) if sysid == 0 else {self._address_for(sysid)}
         sent = False
         for addr in targets:
             if addr is None:
                 continue
             if self._serial is not None:
-                self._serial.write(buf)
+                self._serial.write(frame)
                 sent = True
             elif self._transport is not None:
-                self._transport.sendto(buf, addr)
+                self._transport.sendto(frame, addr)
                 sent = True
         return sent
 
@@ -282,7 +291,7 @@ class MavlinkLink:
         return sysid in self.peers or 0 in self.peers
 
 
-def _discard_partial_frame(parser: M.MAVLink) -> None:
+def discard_partial_frame(parser: M.MAVLink) -> None:
     """Forget the bytes pymavlink keeps for a frame still incomplete (its parser's own reset)."""
     parser.buf = bytearray()
     parser.buf_index = 0
