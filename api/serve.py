@@ -70,13 +70,13 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]",
                    help="a MAVLink network of its own (repeatable): its vehicles' ids are sysid_offset + their system"
                         " ids; beside it each --connect URL is a network too (offset 0)")
-    p.add_argument("--forward", action="append", type=_forward, default=None, metavar="URL[,network=NAME]",
+    p.add_argument("--forward", action="append", type=_forward, default=None, metavar="URL[,network=NAME][,readonly]",
                    help="also relay the vehicles' MAVLink to udpout://HOST:PORT or udpin://0.0.0.0:PORT (to every "
                         "peer that sent there), e.g. for QGroundControl, and its frames to the vehicles (repeatable;"
-                        " one network each, default the first)")
+                        " one network each, default the first; readonly: its commands are dropped)")
     p.add_argument("--forward-readonly", action="store_true", default=None,
-                   help="forwarded GCSs may read (heartbeats, parameter and mission reads) but their commands are "
-                        "dropped (still audited)")
+                   help="every --forward endpoint read-only: forwarded GCSs may read (heartbeats, parameter and "
+                        "mission reads) but their commands are dropped (still audited)")
     p.add_argument("--time-scale", type=float, default=None,
                    help="vehicle seconds per wall second (match the emulator's --speedup; default 1)")
     p.add_argument("--origin", type=_origin, default=None,

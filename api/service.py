@@ -133,7 +133,8 @@ class Service:
         names = [spec.name for spec in self.settings.networks]
         for spec in self.settings.forwards:
             forwarder = Forwarder(spec, network_links(self.gcs.links, spec.network, names),
-                                  readonly=self.settings.forward_readonly, on_command=self._audit_forwarded)
+                                  readonly=spec.readonly or self.settings.forward_readonly,
+                                  on_command=self._audit_forwarded)
             await forwarder.open()
             self.forwarders.append(forwarder)
 

@@ -1,8 +1,8 @@
 """MAVLink forwarding, as MAVProxy's --out and mavlink-router do: QGroundControl or MAVProxy watch
 (and, unless read-only, command) the vehicles while the service holds their link.
 
-    udpout://HOST:PORT[,network=NAME]     send to a fixed GCS address from an ephemeral port
-    udpin://0.0.0.0:PORT[,network=NAME]   listen; send to every address that has sent here
+    udpout://HOST:PORT[,network=NAME][,readonly]     send to a fixed GCS address from an ephemeral port
+    udpin://0.0.0.0:PORT[,network=NAME][,readonly]   listen; send to every address that has sent here
 
 Every frame the network's links believe (gcs.trust) goes out to the endpoint verbatim (the
 wire bytes: signatures and sequence numbers as the vehicle sent them, system ids the vehicles' own
@@ -13,7 +13,8 @@ uses, so the vehicle's replies reach the service and are forwarded like the rest
 A forward belongs to one network (gcs.networks) because the system ids a GCS on it sees repeat
 across networks. Frames that command a vehicle (COMMANDS, and COMMAND_LONG/INT other than the
 read requests in READ_COMMANDS) are reported to `on_command` (the service's audit log) with
-their source; a read-only forward drops them. Malformed datagrams are dropped and counted.
+their source; a read-only forward (`readonly`, or the service's --forward-readonly) drops
+them. Malformed datagrams are dropped and counted.
 """
 
 from __future__ import annotations
@@ -44,8 +45,12 @@ COMMANDS = frozenset({
     "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_WRITE_PARTIAL_LIST",
     "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET",
     "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_HOME_POSITION",
-    "SET_GPS_GLOBAL_ORIGIN", "LOG_ERASE", "SETUP_SIGNING", "FILE_TRANSFER_PROTOCOL",
+    "SET_GPS_GLOBAL_ORIGIN", "LOG_ERASE", "SETUP_SIGNING",
 })
+# MAVLink FTP opcodes that change the vehicle's files (CreateFile, WriteFile, RemoveFile, CreateDirectory,
+# RemoveDirectory, OpenFileWO, TruncateFile, Rename); the rest read (QGroundControl's parameter and
+# metadata downloads) and pass a read-only forward. The opcode is payload byte 3 (after seq, session).
+FTP_WRITE_OPCODES = frozenset({6, 7, 8, 9, 10, 11, 12, 13})
 # COMMAND_LONG/INT commands that only ask for something: they pass a read-only forward unaudited.
 READ_COMMANDS = frozenset({
     M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_PROTOCOL_VERSION, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
@@ -66,33 +71,39 @@ def is_command(msg: M.MAVLink_message) -> bool:
     kind = msg.get_type()
     if kind in ("COMMAND_LONG", "COMMAND_INT"):
         return msg.command not in READ_COMMANDS
+    if kind == "FILE_TRANSFER_PROTOCOL":
+        return msg.payload[3] in FTP_WRITE_OPCODES
     return kind in COMMANDS
 
 
 @dataclass(frozen=True)
 class ForwardSpec:
-    """One --forward endpoint: its URL and the network it belongs to (None: the first)."""
+    """One --forward endpoint: its URL, the network it belongs to (None: the first), read-only or not."""
 
     url: LinkUrl
     network: str | None = None
+    readonly: bool = False
 
     @classmethod
     def parse(cls, text: str) -> ForwardSpec:
-        """From udpin://HOST:PORT or udpout://HOST:PORT, then optionally ,network=NAME (LinkError)."""
+        """From udpin://HOST:PORT or udpout://HOST:PORT, then optionally ,network=NAME and ,readonly (LinkError)."""
         url, *parts = text.strip().split(",")
-        network = None
+        network, readonly = None, False
         for part in parts:
-            key, eq, value = part.partition("=")
-            if key.strip() != "network" or not eq or not value.strip() or network is not None:
-                raise LinkError(f"--forward wants URL[,network=NAME], got {text!r}")
-            network = value.strip()
+            key, eq, value = (p.strip() for p in part.partition("="))
+            if key == "readonly" and not eq and not readonly:
+                readonly = True
+            elif key == "network" and value and network is None:
+                network = value
+            else:
+                raise LinkError(f"--forward wants URL[,network=NAME][,readonly], got {text!r}")
         parsed = LinkUrl.parse(url)
         if parsed.scheme not in ("udpin", "udpout"):
             raise LinkError(f"--forward takes udpin:// or udpout:// URLs, not {url!r}")
-        return cls(parsed, network)
+        return cls(parsed, network, readonly)
 
     def __str__(self) -> str:
-        return str(self.url) + (f",network={self.network}" if self.network else "")
+        return str(self.url) + (f",network={self.network}" if self.network else "") + (",readonly" * self.readonly)
 
 
 @dataclass

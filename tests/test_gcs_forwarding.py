@@ -2,11 +2,12 @@
 `uavcluster serve` process with --forward udpin://127.0.0.1:PORT, and a pymavlink "QGroundControl"
 on that port. It sees every vehicle's HEARTBEAT and GLOBAL_POSITION_INT, its PARAM_REQUEST_READ is
 answered, its PARAM_SET is obeyed and audited with its source; malformed datagrams are counted and
-change nothing; then, on a service restarted with --forward-readonly, the PARAM_SET is audited as
-dropped and not obeyed while reads still work."""
+change nothing; on a second, read-only forward port of the same service the PARAM_SET is audited as
+dropped and not obeyed while reads still work (--forward-readonly makes every endpoint so)."""
 
 from __future__ import annotations
 
+import argparse
 import socket
 import time
 
@@ -81,10 +82,11 @@ def _audit(url: str, token: str) -> list[dict]:
     return [e for e in r.json() if e["action"] == "mavlink.PARAM_SET"]
 
 
-def _metric(url: str, token: str, kind: str) -> float:
+def _metric(url: str, token: str, port: int, kind: str) -> float:
     text = httpx.get(f"{url}/metrics", headers={"Authorization": f"Bearer {token}"}, timeout=5.0).text
     for line in text.splitlines():
-        if line.startswith("uavc_mavlink_forward_frames_total{") and f'kind="{kind}"' in line:
+        if (line.startswith("uavc_mavlink_forward_frames_total{") and f'kind="{kind}"' in line
+                and f'forward="udpin://127.0.0.1:{port}"' in line):
             return float(line.rsplit(" ", 1)[1])
     raise AssertionError(f"no forward counter {kind} in /metrics")
 
@@ -103,24 +105,45 @@ def test_forward_spec_parsing():
     spec = ForwardSpec.parse("udpin://0.0.0.0:14560,network=b")
     assert (spec.url.scheme, spec.url.port, spec.network) == ("udpin", 14560, "b")
     assert ForwardSpec.parse("udpout://10.0.0.5:14550").network is None
-    for bad in ("serial:///dev/ttyUSB0:57600", "udpin://0.0.0.0:14560,net=b", "tcp://x:1", "udpout://h:0"):
+    assert ForwardSpec.parse("udpin://0.0.0.0:14560,readonly").readonly
+    for bad in ("serial:///dev/ttyUSB0:57600", "udpin://0.0.0.0:14560,net=b", "udpin://0.0.0.0:1,readonly=no",
+                "tcp://x:1", "udpout://h:0"):
         with pytest.raises(LinkError):
             ForwardSpec.parse(bad)
     assert is_command(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0))
     assert not is_command(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, 33, 0, 0, 0, 0, 0, 0))
     assert not is_command(m.MAVLink_param_request_read_message(1, 1, b"X", -1))
+    ftp = [0, 0, 0, 5] + [0] * 247  # seq, session, opcode ReadFile
+    assert not is_command(m.MAVLink_file_transfer_protocol_message(0, 1, 1, ftp))
+    ftp[3] = 7  # WriteFile
+    assert is_command(m.MAVLink_file_transfer_protocol_message(0, 1, 1, ftp))
+
+
+def test_forward_readonly_flag_makes_every_endpoint_readonly():
+    from api.serve import _settings, add_serve_arguments
+
+    parser = argparse.ArgumentParser()
+    add_serve_arguments(parser)
+    args = parser.parse_args(["--forward", "udpin://127.0.0.1:14560", "--forward-readonly"])
+    settings = _settings(args)
+    assert settings.forward_readonly and [str(f) for f in settings.forwards] == ["udpin://127.0.0.1:14560"]
+    assert not _settings(parser.parse_args(["--forward", "udpout://127.0.0.1:14570"])).forward_readonly
+    with pytest.raises(ValueError, match="no network 'b'"):
+        _settings(parser.parse_args(["--forward", "udpin://127.0.0.1:14560,network=b"]))
 
 
 def test_qgc_on_a_forward_port_watches_reads_and_commands(tmp_path):
+    """One service, two forward ports: a read-write one and a read-only one (the same Forwarder
+    setting that --forward-readonly gives every endpoint)."""
     db_url = f"sqlite:///{tmp_path / 'uavcluster.db'}"
     token = commander_token(db_url)
     base, gcs_port = free_port_plan(VEHICLES)
     sim = EmulatorProcess(VEHICLES, SPEEDUP, gcs_port, base, tmp_path / "sim.log")
     sim.start()
-    forward_port = free_udp_port()
-    forward = ["--forward", f"udpin://127.0.0.1:{forward_port}"]
+    port, readonly_port = free_udp_port(), free_udp_port()
+    forward = ["--forward", f"udpin://127.0.0.1:{port}", "--forward", f"udpin://127.0.0.1:{readonly_port},readonly"]
     service = ServiceProcess(free_tcp_port(), db_url, gcs_port, SPEEDUP, tmp_path / "service.log", VEHICLES, forward)
-    qgc = FakeQgc(forward_port)
+    qgc, observer = FakeQgc(port), FakeQgc(readonly_port)
     try:
         service.start()
         service.wait_ready(VEHICLES, 60.0, {"emulator": sim})
@@ -136,7 +159,7 @@ def test_qgc_on_a_forward_port_watches_reads_and_commands(tmp_path):
 
         qgc.send(m.MAVLink_param_set_message(2, 1, PARAM.encode(), 9.5, m.MAV_PARAM_TYPE_REAL32))
         entry = _wait_audit(service.url, token, 1)[0]
-        assert entry["officer"].startswith(f"forward udpin://127.0.0.1:{forward_port} 127.0.0.1:")
+        assert entry["officer"].startswith(f"forward udpin://127.0.0.1:{port} 127.0.0.1:")
         assert (entry["target"], entry["outcome"], entry["detail"]["param_value"]) == ("vehicle/2", "forwarded", 9.5)
         deadline = time.monotonic() + DEADLINE_S
         while qgc.param_value(2) != pytest.approx(9.5):  # the vehicle obeyed (its PARAM_VALUE may come first)
@@ -145,21 +168,20 @@ def test_qgc_on_a_forward_port_watches_reads_and_commands(tmp_path):
         for junk in (b"\xfd\x09\x00\x00garbage", b"\x00" * 40, b"\xfe" + bytes(range(60))):
             qgc.sock.sendto(junk, qgc.addr)
         deadline = time.monotonic() + DEADLINE_S
-        while _metric(service.url, token, "malformed") < 1:
+        while _metric(service.url, token, port, "malformed") < 1:
             assert time.monotonic() < deadline, "malformed datagrams not counted"
             time.sleep(0.1)
         assert qgc.param_value(1) == pytest.approx(12.0)  # still forwarding, vehicle 1 untouched
 
-        service.stop()
-        service.extra_args = [*forward, "--forward-readonly"]
-        service.start()
-        service.wait_ready(VEHICLES, 60.0, {"emulator": sim})
-        qgc.send(m.MAVLink_param_set_message(2, 1, PARAM.encode(), 7.0, m.MAV_PARAM_TYPE_REAL32))
+        observer.send(m.MAVLink_param_set_message(2, 1, PARAM.encode(), 7.0, m.MAV_PARAM_TYPE_REAL32))
         newest = _wait_audit(service.url, token, 2)[0]
+        assert newest["officer"].startswith(f"forward udpin://127.0.0.1:{readonly_port} 127.0.0.1:")
         assert (newest["detail"]["param_value"], newest["outcome"]) == (7.0, "dropped: read-only forward")
-        assert qgc.param_value(2) == pytest.approx(9.5)  # read through, the dropped write never arrived
-        assert _metric(service.url, token, "readonly_dropped") == 1
+        assert observer.param_value(2) == pytest.approx(9.5)  # read through, the dropped write never arrived
+        assert _metric(service.url, token, readonly_port, "readonly_dropped") == 1
+        assert service.alive()
     finally:
         qgc.close()
+        observer.close()
         service.stop()
         sim.stop()
