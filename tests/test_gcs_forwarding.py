@@ -8,6 +8,7 @@ dropped and not obeyed while reads still work (--forward-readonly makes every en
 from __future__ import annotations
 
 import argparse
+import asyncio
 import socket
 import time
 
@@ -117,6 +118,89 @@ def test_forward_spec_parsing():
     assert not is_command(m.MAVLink_file_transfer_protocol_message(0, 1, 1, ftp))
     ftp[3] = 7  # WriteFile
     assert is_command(m.MAVLink_file_transfer_protocol_message(0, 1, 1, ftp))
+
+
+def test_a_forward_belongs_to_one_network_and_relays_verbatim():
+    """In process, two networks whose vehicles are both system 1 (vehicles 1 and 101): a forward on
+    network b relays b's frames byte for byte and none of a's, its PARAM_REQUEST_READ for system 1
+    reaches b's vehicle only, its garbage is counted, and its commands reach the hook."""
+    from gcs.forwarding import Forwarder, network_links
+    from gcs.ground_control import GroundControl
+    from gcs.networks import NetworkSpec
+
+    async def scenario() -> None:
+        gcs = GroundControl()
+        a = await gcs.add_network(NetworkSpec.parse("a=udpin://127.0.0.1:0,allow=1-5"))
+        b = await gcs.add_network(NetworkSpec.parse("b=udpin://127.0.0.1:0,sysid_offset=100,allow=1-5"))
+        commands = []
+        spec = ForwardSpec.parse("udpin://127.0.0.1:0,network=b")
+        forwarder = Forwarder(spec, network_links(gcs.links, spec.network, ["a", "b"]),
+                              on_command=lambda *args: commands.append(args))
+        await forwarder.open()
+        vehicles = {}
+        for name, link in (("a", a), ("b", b)):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", 0))
+            sock.setblocking(False)
+            vehicles[name] = (sock, link.local_port, m.MAVLink(None, srcSystem=1, srcComponent=1))
+        qgc = FakeQgc(forwarder.local_port)
+        qgc.sock.setblocking(False)
+        loop = asyncio.get_running_loop()
+        try:
+            qgc.heartbeat()
+            await _until(lambda: forwarder._peers, "the forward to learn its GCS")  # noqa: SLF001
+            frames = {}
+            for name, (sock, port, mav) in vehicles.items():  # a distinct sequence number on each network
+                mav.seq = 7 if name == "a" else 42
+                frames[name] = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 1, 0, 3,
+                                                           3).pack(mav)
+                sock.sendto(frames[name], ("127.0.0.1", port))
+            await _until(lambda: gcs.state.vehicle(1) and gcs.state.vehicle(101), "vehicles 1 and 101")
+            got = await loop.sock_recv(qgc.sock, 4096)
+            assert got == frames["b"]  # verbatim: system 1, b's sequence number
+            assert forwarder.stats.frames_out == 1  # a's frame was not relayed
+
+            qgc.send(m.MAVLink_param_request_read_message(1, 1, PARAM.encode(), -1))
+            sock_b = vehicles["b"][0]
+            request = await _receive(sock_b, "PARAM_REQUEST_READ")  # the GCS's own heartbeats come between
+            assert (request.get_srcSystem(), request.target_system, request.param_id) == (255, 1, PARAM)
+            with pytest.raises(BlockingIOError):  # sent in the same call as b's copy: a's would be here now
+                while True:
+                    frame = vehicles["a"][0].recv(4096)
+                    assert m.MAVLink(None).parse_buffer(frame)[0].get_type() == "HEARTBEAT"  # the GCS's own
+
+            qgc.sock.sendto(b"\xfd\x05not mavlink", qgc.addr)
+            qgc.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0))
+            await _receive(sock_b, "COMMAND_LONG")
+            assert forwarder.stats.malformed >= 1
+            assert [(c[1], c[2].get_type(), c[3]) for c in commands] == [(101, "COMMAND_LONG", False)]
+            assert commands[0][0].startswith(f"forward {forwarder.name} 127.0.0.1:")
+        finally:
+            qgc.close()
+            for sock, _port, _mav in vehicles.values():
+                sock.close()
+            forwarder.close()
+            await gcs.close()
+
+    asyncio.run(scenario())
+
+
+async def _receive(sock: socket.socket, kind: str, timeout_s: float = 10.0):
+    parser = m.MAVLink(None)
+    async with asyncio.timeout(timeout_s):
+        while True:
+            data = await asyncio.get_running_loop().sock_recv(sock, 4096)
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() == kind:
+                    return msg
+
+
+async def _until(predicate, what: str, timeout_s: float = 10.0) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        assert loop.time() < deadline, f"timed out waiting for {what}"
+        await asyncio.sleep(0.01)
 
 
 def test_forward_readonly_flag_makes_every_endpoint_readonly():
