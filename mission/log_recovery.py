@@ -80,15 +80,25 @@ def missing_pm25(readings: Iterable[LoggedReading], live: LiveReadings,
                  on_work_path: Callable[[tuple[float, float, float]], bool] | None = None
                  ) -> list[tuple[float, LoggedReading]]:
     """(mission time, reading) of each logged PM2.5 reading the live stream lost: within the span of
-    the live readings, and (on_work_path, given the logged local NED) before or after it where the
-    vehicle was on its work path, whose first and last live readings the link may have lost too."""
-    if not live.times:
+    the live readings, and (on_work_path, given the logged local NED) the unbroken run of readings on
+    the work path just before and just after it, whose live copies the link may have lost too. Only an
+    unbroken run: a vehicle whose home is beside the path passes the work altitude there again when it
+    lands, which is not survey work."""
+    pm25 = [r for r in readings if r.name == "PM25"]
+    if not live.times or not pm25:
         return []
     first, last = min(live.times), max(live.times)
     t_first = live.times[first]
-    return [(t_first + (r.boot_ms - first) / 1000.0, r) for r in readings
-            if r.name == "PM25" and r.boot_ms not in live.times
-            and (first <= r.boot_ms <= last or (on_work_path is not None and on_work_path(r.ned)))]
+    inside = [k for k, r in enumerate(pm25) if first <= r.boot_ms <= last]
+    if not inside:
+        return []
+    lo, hi = inside[0], inside[-1]
+    if on_work_path is not None:
+        while lo > 0 and on_work_path(pm25[lo - 1].ned):
+            lo -= 1
+        while hi < len(pm25) - 1 and on_work_path(pm25[hi + 1].ned):
+            hi += 1
+    return [(t_first + (r.boot_ms - first) / 1000.0, r) for r in pm25[lo:hi + 1] if r.boot_ms not in live.times]
 
 
 def work_path_test(path_ne, work_alt_m: float, origin_ne: tuple[float, float], horizontal_m: float = 5.0,

@@ -169,10 +169,13 @@ def test_readings_on_the_work_path_beyond_the_live_span_are_taken_too():
     assert not on((5.0, 120.0, -20.0)) and not on((-10.0, 50.0, -20.0))  # off its ends, beside it
     logged = [LoggedReading(1000 * k, "PM25", 40.0 + k, (5.0, 10.0 * k, -20.0 if k < 8 else -30.0))
               for k in range(10)]
+    # ... then home, beside the lane's start, descending through the work altitude to land there
+    logged += [LoggedReading(1000 * k, "PM25", 40.0 + k, (5.0, 0.0, -20.0)) for k in (10, 11)]
     live = LiveReadings()
     live.add(3000, 3.0)
     live.add(5000, 5.0)
     within = [r.boot_ms for _t, r in missing_pm25(logged, live)]
     assert within == [4000]
     wider = [r.boot_ms for _t, r in missing_pm25(logged, live, on)]
-    assert wider == [0, 1000, 2000, 4000, 6000, 7000]  # 8000 and 9000 were climbing away at 30 m
+    # 8000 and 9000 were climbing away at 30 m, which ends the run: the landing at 10 and 11 s is not work
+    assert wider == [0, 1000, 2000, 4000, 6000, 7000]
