@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-import socket
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
@@ -33,7 +32,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .errors import LinkError  # noqa: E402
-from .links import MAX_SENDER_PARSERS, LinkUrl, MavlinkLink, discard_partial_frame  # noqa: E402
+from .links import MAX_SENDER_PARSERS, LinkUrl, MavlinkLink, discard_partial_frame, udp_socket  # noqa: E402
 from .networks import vehicle_id  # noqa: E402
 
 M = mavlink
@@ -139,17 +138,7 @@ class Forwarder:
 
     async def open(self) -> None:
         u = self.spec.url
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            if u.scheme == "udpin":
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                sock.bind((u.host, u.port))
-            else:
-                sock.bind(("0.0.0.0", 0))
-        except OSError as exc:
-            sock.close()
-            raise LinkError(f"cannot open forward {u}: {exc}") from exc
-        sock.setblocking(False)
+        sock = udp_socket(u, "forward ")
         loop = asyncio.get_running_loop()
         self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         if u.scheme == "udpout":

@@ -109,6 +109,25 @@ class SequenceStats:
 Handler = Callable[["MavlinkLink", M.MAVLink_message, tuple], "bool | None"]  # False: not believed
 
 
+def udp_socket(u: LinkUrl, what: str, receive_buffer: int | None = None) -> socket.socket:
+    """A non-blocking UDP socket for a udpin URL (bound to its address) or a udpout one (a spare local
+    port); LinkError naming `what` and the URL if it cannot be had."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if receive_buffer is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
+    try:
+        if u.scheme == "udpin":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((u.host, u.port))
+        else:
+            sock.bind(("0.0.0.0", 0))
+    except OSError as exc:
+        sock.close()
+        raise LinkError(f"cannot open {what}{u}: {exc}") from exc
+    sock.setblocking(False)
+    return sock
+
+
 @dataclass
 class MavlinkLink:
     """A datagram (or serial) MAVLink endpoint shared by every vehicle heard on it."""
@@ -151,18 +170,7 @@ class MavlinkLink:
         if u.scheme == "serial":
             await self._open_serial()
             return
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
-        try:
-            if u.scheme == "udpin":
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                sock.bind((u.host, u.port))
-            else:
-                sock.bind(("0.0.0.0", 0))
-        except OSError as exc:
-            sock.close()
-            raise LinkError(f"cannot open {u}: {exc}") from exc
-        sock.setblocking(False)
+        sock = udp_socket(u, "", receive_buffer=1 << 21)
         self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         if u.scheme == "udpout":
             self.peers[0] = (u.host, u.port)  # every system lives behind the fixed remote
