@@ -491,9 +491,19 @@ class MissionExecutor:
         # they are: the formation's reference brings them to the patrol altitude.
         took_off = [s for s in ids if s not in airborne]
         deadline = loop.time() + 60.0 / self.time_scale + 20.0
+        retried: dict[int, int] = {}
         while not all(self.gcs.vehicle(s).relative_alt_m > alt - 2.0 for s in took_off):
             if loop.time() > deadline:
                 raise MissionError("patrol: the vehicles did not reach their altitude in time")
+            for s in took_off:
+                v = self.gcs.vehicle(s)
+                if v.mode == "TAKEOFF" and not v.armed and not v.in_air and retried.get(s, 0) < 2:
+                    # Its takeoff was accepted, then PX4 disarmed it on the ground (COM_DISARM_PRFLT counts
+                    # from its arm, which waited for the slowest vehicle's): arm and take off again.
+                    retried[s] = retried.get(s, 0) + 1
+                    log.warning("vehicle %d: disarmed on the ground after its takeoff was accepted: again", s)
+                    with contextlib.suppress(GcsError):
+                        await self.gcs.arm_and_takeoff(s, self.plan.leg(s).transit_alt_m)
             await asyncio.sleep(0.1)
         route = np.asarray(self.plan.route_ne, dtype=float)
         formation = formation_for(extra["formation"], len(ids), extra["spacing_m"])
