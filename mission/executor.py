@@ -414,7 +414,8 @@ class MissionExecutor:
             return  # no survey span to fill
         if self.plan.kind == "water_sampling" and all((s, site) in self._sampled for site in leg.site_ids):
             return  # every site of the leg is stored already
-        readings = await fetch_flight_log(self.gcs, s, PAYLOAD)
+        heard = self._payload_clock.get(s, LiveReadings()).times
+        readings = await fetch_flight_log(self.gcs, s, PAYLOAD, heard=set(heard))
         if self.plan.kind == "dust_monitoring":
             on_path = work_path_test(leg.waypoints_ne, leg.work_alt_m, (float(origin[0]), float(origin[1])))
             found = missing_pm25(readings, self._live_pm25[s], on_path)

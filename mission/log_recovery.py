@@ -60,20 +60,22 @@ class LoggedSample:
     ned: tuple[float, float, float]
 
 
-async def fetch_flight_log(gcs: GroundControl, sysid: int, component: int,
-                           timeout_s: float = 60.0) -> list[LoggedReading]:
-    """Every reading of the component's latest log ([] when it has none or the link gave up: the
-    live readings then stand alone, which is said in the log)."""
+async def fetch_flight_log(gcs: GroundControl, sysid: int, component: int, timeout_s: float = 60.0,
+                           heard: Collection[int] = ()) -> list[LoggedReading]:
+    """Every reading of the component's latest log that holds one of the live readings' times (heard;
+    the latest log when none is given): a bounce on landing starts a log of its own after the flight.
+    [] when there is none or the link gave up: the live readings then stand alone, as the log says."""
     try:
         logs = await list_logs(gcs, sysid, component)
-        if not logs:
-            return []
-        log_id = max(logs)
-        data = await fetch_log(gcs, sysid, component, log_id, logs[log_id], timeout_s)
+        for log_id in sorted(logs, reverse=True)[:4]:
+            readings = unpack_readings(await fetch_log(gcs, sysid, component, log_id, logs[log_id], timeout_s))
+            if not heard or any(r.boot_ms in heard for r in readings):
+                return readings
     except GcsError as exc:
         log.warning("vehicle %d: payload log not fetched (%s); only the live readings are kept", sysid, exc)
         return []
-    return unpack_readings(data)
+    log.warning("vehicle %d: no payload log holds the readings heard live; only those are kept", sysid)
+    return []
 
 
 def missing_pm25(readings: Iterable[LoggedReading], live: LiveReadings,

@@ -178,18 +178,23 @@ def test_patrol_flies_to_done_over_a_lossy_link(lossy):
     lossy.wait_idle(c, 120)
 
 
-def _logged_readings(port: int, sysid: int) -> list[float]:
-    """The PM2.5 values of the vehicle's last flight log, read over its own lossless API link."""
+def _logged_readings(port: int, sysid: int, stored: set[float]) -> list[float]:
+    """The PM2.5 values of the vehicle's latest flight log holding a stored value (a bounce on landing
+    starts a log of its own), read over its own lossless API link."""
     async def read() -> list[float]:
         gcs = GroundControl()
         try:
             await gcs.connect(f"udpin://127.0.0.1:{port}")
             await gcs.wait_for_vehicles(1, timeout_s=30.0)
             logs = await list_logs(gcs, sysid, PAYLOAD)
-            data = await fetch_log(gcs, sysid, PAYLOAD, max(logs), logs[max(logs)])
+            for log_id in sorted(logs, reverse=True):
+                values = [r.value for r in unpack_readings(await fetch_log(gcs, sysid, PAYLOAD, log_id, logs[log_id]))
+                          if r.name == "PM25"]
+                if stored.intersection(values):
+                    return values
+            return []
         finally:
             await gcs.close()
-        return [r.value for r in unpack_readings(data) if r.name == "PM25"]
 
     return asyncio.run(read())
 
@@ -214,8 +219,8 @@ def test_a_dust_survey_keeps_its_readings_over_a_lossy_link(lossy):
         db.close()
     for sysid in m["vehicles"]:
         stored = [value for v, value in rows if v == sysid]
-        logged = _logged_readings(lossy.sim.api_port(sysid - 1), sysid)
         kept = set(stored)
+        logged = _logged_readings(lossy.sim.api_port(sysid - 1), sysid, kept)
         at = [k for k, value in enumerate(logged) if value in kept]  # float32 values, exactly as sent
         span = logged[at[0]:at[-1] + 1]
         print(f"vehicle {sysid}: {len(stored)} readings stored, {len(span)} logged in the survey span")
