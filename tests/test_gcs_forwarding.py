@@ -21,6 +21,8 @@ from bench.api_stack import EmulatorProcess, ServiceProcess, commander_token, fr
 from gcs.errors import LinkError
 from gcs.forwarding import ForwardSpec, is_command
 
+from .test_gcs_networks import _until
+
 VEHICLES = 2
 PARAM = "MPC_XY_VEL_MAX"
 DEADLINE_S = 20.0
@@ -193,14 +195,6 @@ async def _receive(sock: socket.socket, kind: str, timeout_s: float = 10.0):
             for msg in parser.parse_buffer(data) or []:
                 if msg.get_type() == kind:
                     return msg
-
-
-async def _until(predicate, what: str, timeout_s: float = 10.0) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not predicate():
-        assert loop.time() < deadline, f"timed out waiting for {what}"
-        await asyncio.sleep(0.01)
 
 
 def test_forward_readonly_flag_makes_every_endpoint_readonly():
