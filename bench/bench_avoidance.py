@@ -592,7 +592,11 @@ class MpcMethod(NoneMethod):
         obs = _offset_obstacles(w, self.rounds, CTRL_MARGIN_M)
         ref = None
         if w.guide is not None and w.uav_index is not None:
-            ref = w.guide.reference(w.pos, w.vel, w.uav_index, self.config.horizon, DT_S, self.uav) + off[:, None]
+            guide, uav_index = w.guide, w.uav_index
+
+            def ref(idx: np.ndarray) -> np.ndarray:  # only the UAVs re-planned (the guide walk is costly)
+                return guide.reference(w.pos[idx], w.vel[idx], uav_index[idx], self.config.horizon, DT_S,
+                                       self.uav) + off[idx, None]
         out = self.ctl.step(w.pos + off, w.vel, w.goal + off, self.uav["radius_m"], obs, ref_pos_m=ref,
                             active=w.active)
         return Command("acc", out.ref_pos_m - off, out.ref_vel_mps, out.u_mps2)

@@ -179,6 +179,29 @@ def obstacle_distance(points_m: FloatArray, obstacles: Obstacles, obs_idx: IntAr
     return dist, grad
 
 
+@dataclass(frozen=True)
+class PredictedObstacles:
+    """The obstacles predicted at t + k dt, k = 0..steps-1, and all of them merged into one set
+    (step k's obstacle j at k * count + j), so a distance along a whole horizon is one call."""
+
+    at: list[Obstacles]
+    merged: Obstacles
+    count: int
+
+    @classmethod
+    def of(cls, obstacles: Obstacles, dt_s: float, steps: int) -> PredictedObstacles:
+        at = [obstacles.predicted(k * dt_s) for k in range(steps)]
+        return cls(at, Obstacles.merge(at), obstacles.count)
+
+    def distance(self, points_m: FloatArray, obs_idx: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Signed distance (r, S) and unit (sub)gradient (r, S, d) from point k of each row of
+        points_m (r, S, d) to obstacle obs_idx[row] as predicted at step k (S <= steps)."""
+        r, steps, d = points_m.shape
+        flat = (np.asarray(obs_idx, dtype=np.int64)[:, None] + self.count * np.arange(steps)[None]).ravel()
+        dist, grad = obstacle_distance(points_m.reshape(-1, d), self.merged, flat)
+        return dist.reshape(r, steps), grad.reshape(r, steps, d)
+
+
 def pair_h(pos_m: FloatArray, radius_m: FloatArray, i_idx: IntArray, j_idx: IntArray,
            margin_m: float = 0.0) -> FloatArray:
     """Eq 34 for UAV pairs: ||p_i - p_j|| - r_i - r_j - margin."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,11 @@ from .mpc_planner import DcbfMpc
 from .mpc_solver import QpObserver
 from .mpc_trigger import TRIGGER_REASONS, EventTrigger, trigger_batch
 from .safety import BoolArray
+
+# A reference given per UAV: an (n, H+1, d) array, or a function of the UAV indices re-planned
+# this wave that returns theirs (len(idx), H+1, d): a costly reference is then built only for the
+# few UAVs whose trigger fired.
+Reference = FloatArray | Callable[[IntArray], FloatArray]
 
 
 @dataclass(frozen=True)
@@ -124,14 +130,19 @@ class EventTriggeredMpc:
         return np.concatenate([i, j]), np.concatenate([j, i])
 
     def _solve(self, idx: IntArray, act: IntArray, pos: FloatArray, vel: FloatArray, goal: FloatArray,
-               rad: FloatArray, obstacles: Obstacles | None, ref_pos_m: FloatArray | None,
+               rad: FloatArray, obstacles: Obstacles | None, ref_pos_m: Reference | None,
                start: tuple[FloatArray, FloatArray]) -> MpcResult:
         assert self._u_last is not None
         hor, n, d = self.config.horizon, pos.shape[0], pos.shape[1]
         pub = self._published(pos, vel)
         where = np.full(n, -1, dtype=np.int64)
         where[idx] = np.arange(idx.size)
-        ref = None if ref_pos_m is None else np.asarray(ref_pos_m, dtype=float)[idx]
+        if ref_pos_m is None:
+            ref = None
+        elif callable(ref_pos_m):
+            ref = np.asarray(ref_pos_m(idx), dtype=float)
+        else:
+            ref = np.asarray(ref_pos_m, dtype=float)[idx]
         warm = None if self._dual is None else self._dual[idx]
         start_pos, start_vel = start
         res = self.mpc.solve(start_pos[idx], start_vel[idx], goal[idx], rad[idx], obstacles=obstacles,
@@ -178,8 +189,10 @@ class EventTriggeredMpc:
         return bad
 
     def step(self, pos_m: FloatArray, vel_mps: FloatArray, goal_m: FloatArray, radius_m: float | FloatArray,
-             obstacles: Obstacles | None = None, ref_pos_m: FloatArray | None = None,
+             obstacles: Obstacles | None = None, ref_pos_m: Reference | None = None,
              active: BoolArray | None = None) -> ControlStep:
+        """One control step of the n UAVs. ref_pos_m: the reference of each UAV (see Reference);
+        None: each MPC's own carrot to its goal."""
         pos = np.asarray(pos_m, dtype=float)
         if pos.ndim != 2 or pos.shape[0] != self.n_uav:
             raise ControlError(f"pos_m must be ({self.n_uav}, d), got {pos.shape}")
@@ -203,8 +216,9 @@ class EventTriggeredMpc:
         else:
             plan_pos, plan_vel = self._plan_pos, self._plan_vel
         assert plan_vel is not None
+        predicted = None if obstacles is None else self.mpc.predicted_obstacles(obstacles)
         masks = trigger_batch(self.trigger, self.config, self._has_plan, self._offset, plan_pos, plan_vel, pos,
-                              vel, rad, obstacles, self._published(pos, vel), cand, on)
+                              vel, rad, predicted, self._published(pos, vel), cand, on)
         names = [r for r in TRIGGER_REASONS if masks[r].any()]
         for r in names:
             self.trigger_counts[r] += int(masks[r].sum())

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .barrier import FloatArray, IntArray, Obstacles
+from .barrier import FloatArray, IntArray, PredictedObstacles
 from .errors import ControlError
 from .geometry import clip_norm
 from .qp import BACKENDS
@@ -174,7 +174,7 @@ class PlanProblem:
     active: BoolArray  # (n, K) slots in use
     a_max: FloatArray  # (d,) shared limits, see MpcConfig.limits
     v_max: FloatArray
-    obs_at: list[Obstacles]  # the obstacles predicted at t + k dt, k = 0..H
+    obs_at: PredictedObstacles  # the obstacles predicted at t + k dt, k = 0..H
     traffic: Traffic
 
     @property

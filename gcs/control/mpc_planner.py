@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .barrier import FloatArray, IntArray, Obstacles
+from .barrier import FloatArray, IntArray, Obstacles, PredictedObstacles
 from .errors import ControlError
 from .geometry import clip_norm
 from .mpc_layout import QpLayout, cost_matrix, primal_guess, qp_values
@@ -52,7 +52,7 @@ class DcbfMpc:
         self._qp = MpcQpSolver(lambda lay: cost_matrix(config, lay), config.qp_backend, config.backend_settings,
                                config.per_uav_solves, observer)
         self.solve_count = 0  # calls of solve()
-        self._obs_cache: tuple[Obstacles, tuple[float, float, float], list[Obstacles]] | None = None
+        self._obs_cache: tuple[Obstacles, tuple[float, float, float], PredictedObstacles] | None = None
         self.retries = 0  # UAV plans re-tried from other guesses because they needed slack
         self.retries_improved = 0
 
@@ -72,13 +72,13 @@ class DcbfMpc:
             self._layouts[d] = QpLayout(cfg.horizon, d, cfg.slots, cfg.polygon_sides)
         return self._layouts[d]
 
-    def _predicted_obstacles(self, obs: Obstacles) -> list[Obstacles]:
+    def predicted_obstacles(self, obs: Obstacles) -> PredictedObstacles:
         """The obstacles at t + k dt, k = 0..H; reused while the same obstacles come back (the
-        waves of one control step)."""
+        trigger and the waves of one control step)."""
         stamp = (float(obs.pos_m.sum()), float(obs.vel_mps.sum()), float(obs.radius_m.sum()))
         if self._obs_cache is not None and self._obs_cache[0] is obs and self._obs_cache[1] == stamp:
             return self._obs_cache[2]
-        obs_at = [obs.predicted(k * self.config.dt_s) for k in range(self.config.horizon + 1)]
+        obs_at = PredictedObstacles.of(obs, self.config.dt_s, self.config.horizon + 1)
         self._obs_cache = (obs, stamp, obs_at)
         return obs_at
 
@@ -116,7 +116,7 @@ class DcbfMpc:
             guess = np.array(np.broadcast_to(guess_pos_m, (n, hor + 1, d)), dtype=float)
             guess[:, 0] = pos
         self.solve_count += 1
-        obs_at = self._predicted_obstacles(obs)
+        obs_at = self.predicted_obstacles(obs)
         slot_obs, slot_trf, active = select_slots(cfg, pos, vel, rad, guess, obs_at, trf)
         prob = PlanProblem(pos, vel, goal, rad, u_prev, ref, ref_vel, slot_obs, slot_trf, active, a_max, v_max,
                            obs_at, trf)

@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .barrier import FloatArray, IntArray, Obstacles, obstacle_distance
+from .barrier import FloatArray, IntArray, PredictedObstacles, obstacle_distance
 from .geometry import ball_pairs
 from .mpc_model import MpcConfig, PlanProblem, Traffic, reach_m
 from .safety import BoolArray
 
 
 def select_slots(config: MpcConfig, pos: FloatArray, vel: FloatArray, rad: FloatArray, guess: FloatArray,
-                 obs_at: list[Obstacles], trf: Traffic) -> tuple[IntArray, IntArray, BoolArray]:
+                 obs_at: PredictedObstacles, trf: Traffic) -> tuple[IntArray, IntArray, BoolArray]:
     """The K objects each UAV gets rows for: (n, K) obstacle index or -1, traffic index or -1,
     and the active mask. Candidates within reach (k-d tree), ranked by their smallest h along
     the guess."""
@@ -21,16 +21,14 @@ def select_slots(config: MpcConfig, pos: FloatArray, vel: FloatArray, rad: Float
     n, d = pos.shape
     reach = reach_m(cfg, vel, d) + cfg.backoff_m
     cand_i, cand_o, cand_t, cand_h = [], [], [], []
-    o0 = obs_at[0]
+    o0 = obs_at.at[0]
     if o0.count:
         drift = hor * cfg.dt_s * (np.linalg.norm(o0.vel_mps, axis=1) + np.maximum(o0.radius_rate_mps, 0))
         ball = reach + rad + float(np.max(o0.radius_m + o0.margin_m + drift)) + 1e-9
         ii, oo = ball_pairs(pos[:, :2], ball, o0.pos_m[:, :2])
         if ii.size:
-            hmin = np.full(ii.size, np.inf)
-            for k in range(hor + 1):
-                dist, _ = obstacle_distance(guess[ii, k], obs_at[k], oo)
-                hmin = np.minimum(hmin, dist - obs_at[k].margin_m[oo] - rad[ii])
+            dist, _ = obs_at.distance(guess[ii, : hor + 1], oo)
+            hmin = (dist - o0.margin_m[oo, None] - rad[ii, None]).min(axis=1)
             dist0, _ = obstacle_distance(pos[ii], o0, oo)
             keep = dist0 - o0.margin_m[oo] - rad[ii] <= reach[ii] + drift[oo]
             cand_i.append(ii[keep])
@@ -82,10 +80,9 @@ def slot_barriers(config: MpcConfig, prob: PlanProblem, pbar: FloatArray,
     ui, si = np.nonzero(slot_obs >= 0)
     if ui.size:
         oo = slot_obs[ui, si]
-        for k in range(hor + 1):
-            dist, grad = obstacle_distance(pbar[ui, k], obs_at[k], oo)
-            h[ui, si, k] = dist - obs_at[k].margin_m[oo] - rad[ui]
-            g[ui, si, k] = grad
+        dist, grad = obs_at.distance(pbar[ui, : hor + 1], oo)
+        h[ui, si] = dist - obs_at.at[0].margin_m[oo, None] - rad[ui, None]
+        g[ui, si] = grad
     ui, si = np.nonzero(slot_trf >= 0)
     if ui.size:
         jj = slot_trf[ui, si]
@@ -121,8 +118,9 @@ def _face_the_uav(config: MpcConfig, prob: PlanProblem, pbar: FloatArray, h: Flo
     for k in np.unique(kk[is_obs]):
         sel = np.flatnonzero(is_obs & (kk == k))
         oo = slot_obs[ui[sel], si[sel]]
-        centre[sel] = obs_at[k].pos_m[oo]
-        size[sel] = obs_at[k].radius_m[oo] + obs_at[k].margin_m[oo] + rad[ui[sel]]
+        o_k = obs_at.at[k]
+        centre[sel] = o_k.pos_m[oo]
+        size[sel] = o_k.radius_m[oo] + o_k.margin_m[oo] + rad[ui[sel]]
     sel = np.flatnonzero(~is_obs)
     if sel.size:
         jj = slot_trf[ui[sel], si[sel]]

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .barrier import FloatArray, IntArray, Obstacles, obstacle_distance
+from .barrier import FloatArray, IntArray, Obstacles, PredictedObstacles
 from .errors import ControlError
 from .geometry import ball_pairs
 from .mpc_model import MpcConfig, reach_m
@@ -46,14 +46,17 @@ class EventTrigger:
 
 def trigger_batch(trigger: EventTrigger, config: MpcConfig, has_plan: BoolArray, offset: IntArray,
                   plan_pos: FloatArray, plan_vel: FloatArray, pos: FloatArray, vel: FloatArray, rad: FloatArray,
-                  obstacles: Obstacles | None, published: FloatArray, candidates: tuple[IntArray, IntArray],
-                  check: BoolArray) -> dict[str, BoolArray]:
+                  obstacles: Obstacles | PredictedObstacles | None, published: FloatArray,
+                  candidates: tuple[IntArray, IntArray], check: BoolArray) -> dict[str, BoolArray]:
     """Why each UAV re-solves now: reason -> (n,) mask (set only where `check`; a UAV with no
     reason plays its cached plan).
 
     plan_* are (n, H+1, d) cached plans (rows without a plan are ignored), offset the step each
     plan is at, published (n, H+1, d) every UAV's published plan, candidates the UAV pairs (i, j)
-    that can come within reach of each other this horizon (both orders)."""
+    that can come within reach of each other this horizon (both orders); obstacles as they are now,
+    or already predicted over the horizon (PredictedObstacles of H+1 steps)."""
+    if isinstance(obstacles, Obstacles):
+        obstacles = PredictedObstacles.of(obstacles, trigger.dt_s, config.horizon + 1)
     n, hor = pos.shape[0], config.horizon
     none = np.zeros(n, dtype=bool)
     out = {r: none.copy() for r in TRIGGER_REASONS}
@@ -74,22 +77,18 @@ def trigger_batch(trigger: EventTrigger, config: MpcConfig, has_plan: BoolArray,
     valid = idx <= hor
     ahead = plan_pos[rows[:, None], np.minimum(idx, hor)]
     if obstacles is not None and obstacles.count and live.any():
+        now = obstacles.at[0]
         reach = reach_m(config, vel, pos.shape[1])
-        drift = hor * trigger.dt_s * (np.linalg.norm(obstacles.vel_mps, axis=1)
-                                      + np.maximum(obstacles.radius_rate_mps, 0.0))
-        ball = reach + rad + float(np.max(obstacles.radius_m + obstacles.margin_m + drift)) + 1e-9
+        drift = hor * trigger.dt_s * (np.linalg.norm(now.vel_mps, axis=1) + np.maximum(now.radius_rate_mps, 0.0))
+        ball = reach + rad + float(np.max(now.radius_m + now.margin_m + drift)) + 1e-9
         live_idx = np.flatnonzero(live)
-        ii, oo = ball_pairs(pos[live_idx, :2], ball[live_idx], obstacles.pos_m[:, :2])
+        ii, oo = ball_pairs(pos[live_idx, :2], ball[live_idx], now.pos_m[:, :2])
         ii = live_idx[ii]
-        hit = np.zeros(ii.shape[0], dtype=bool)
-        for k in range(hor + 1):
-            sel = np.flatnonzero(valid[ii, k] & ~hit)
-            if sel.size == 0:
-                continue
-            o_k = obstacles.predicted(k * trigger.dt_s)
-            d_pred, _ = obstacle_distance(ahead[ii[sel], k], o_k, oo[sel])
-            hit[sel] |= o_k.margin_m[oo[sel]] + rad[ii[sel]] - d_pred >= 0.0  # eq 37
-        out["obstacle"][ii[hit]] = True
+        if ii.size:
+            d_pred, _ = obstacles.distance(ahead[ii], oo)  # (pairs, H+1): the plan ahead vs the obstacle then
+            g = now.margin_m[oo, None] + rad[ii, None] - d_pred  # eq 37 fires at g >= 0
+            hit = np.any(valid[ii] & (g >= 0.0), axis=1)
+            out["obstacle"][ii[hit]] = True
     ci, cj = candidates
     sel = live[ci] & (ci != cj)
     ci, cj = ci[sel], cj[sel]
