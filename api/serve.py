@@ -260,12 +260,15 @@ def up_allowed_vehicles(args: argparse.Namespace) -> frozenset[int]:
 
 def up_networks(args: argparse.Namespace) -> list:
     """`up --networks K`: emulator k's network (gcs.networks.NetworkSpec), listening on --gcs-port + k with
-    sysid_offset k * 100 per started hundred of --vehicles (5 vehicles: ids 1-5, 101-105; 200: 1-200, 201-400)."""
+    sysid_offset k * 100 per started hundred of --vehicles (5 vehicles: ids 1-5, 101-105; 200: 1-200, 201-400).
+    Networks of 100 vehicles or more ask for the lean stream profile: PX4's 50 Hz streams of a few hundred
+    vehicles are more than one service can read (gcs.stream_watch)."""
     from gcs.networks import NetworkSpec
 
     step = 100 * math.ceil(args.vehicles / 100)
+    streams = "lean" if args.vehicles >= 100 else "px4"
     return [NetworkSpec(f"net{k}", f"udpin://0.0.0.0:{args.gcs_port + k}", k * step,
-                        frozenset(range(1, args.vehicles + 1))) for k in range(args.networks)]
+                        frozenset(range(1, args.vehicles + 1)), streams=streams) for k in range(args.networks)]
 
 
 def run_up(args: argparse.Namespace) -> int:

@@ -48,10 +48,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--networks", type=int, default=1,
                    help="K emulator processes of --vehicles each, on K GCS ports, as K MAVLink networks of one"
                         " ground station (grid scene); reported per network and in total")
+    p.add_argument("--streams", choices=("px4", "lean"), default="px4",
+                   help="the telemetry rates the ground station asks of every vehicle (gcs.stream_watch): px4 keeps"
+                        " PX4 SITL's 50 Hz position and attitude streams; lean is for fleets of a hundred or more")
     p.add_argument("--json", action="store_true")
 
 
-async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance: str = "filter") -> dict:
+async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance: str = "filter",
+               streams: str = "px4") -> dict:
     from gcs.cli import _takeoff
     from gcs.control.consensus import Leader, Limits
     from gcs.control.formation import Formation
@@ -60,7 +64,7 @@ async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance:
     from gcs.ground_control import GroundControl
 
     gcs = GroundControl()
-    await gcs.connect(f"udpin://127.0.0.1:{gcs_port}")
+    await gcs.connect(f"udpin://127.0.0.1:{gcs_port}", streams=streams)
     try:
         ids = [v.sysid for v in await gcs.wait_for_vehicles(n, 60)][:n]
         await _takeoff(gcs, ids, 12.0, 1.0)
@@ -81,12 +85,13 @@ async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance:
         await gcs.close()
 
 
-async def _fly_crossing(n: int, gcs_port: int, seconds: float | None, rate_hz: float, avoidance: str) -> dict:
+async def _fly_crossing(n: int, gcs_port: int, seconds: float | None, rate_hz: float, avoidance: str,
+                        streams: str = "px4") -> dict:
     from bench.gcs_crossing import CrossingScene, fly_crossing
     from gcs.ground_control import GroundControl
 
     gcs = GroundControl()
-    await gcs.connect(f"udpin://127.0.0.1:{gcs_port}")
+    await gcs.connect(f"udpin://127.0.0.1:{gcs_port}", streams=streams)
     try:
         ids = [v.sysid for v in await gcs.wait_for_vehicles(n, 60)][:n]
         return await fly_crossing(gcs, ids, CrossingScene.for_fleet(n), rate_hz, avoidance, seconds)
@@ -94,7 +99,8 @@ async def _fly_crossing(n: int, gcs_port: int, seconds: float | None, rate_hz: f
         await gcs.close()
 
 
-def measure(n: int, seconds: float | None, rate_hz: float, scene: str = "grid", avoidance: str = "filter") -> dict:
+def measure(n: int, seconds: float | None, rate_hz: float, scene: str = "grid", avoidance: str = "filter",
+            streams: str = "px4") -> dict:
     """One size: an emulator process of n vehicles (its log in a temporary file) and this process's GCS."""
     from autopilot_sim.ports import free_port_plan
 
@@ -109,11 +115,11 @@ def measure(n: int, seconds: float | None, rate_hz: float, scene: str = "grid", 
             world = Path(tmp) / "crossing.json"
             world.write_text(json.dumps(crossing.world()))
             cmd += ["--world", str(world)]
-            fly = _fly_crossing(n, gcs_port, seconds, rate_hz, avoidance)
+            fly = _fly_crossing(n, gcs_port, seconds, rate_hz, avoidance, streams)
             budget = (seconds or crossing.crossing_s) + crossing.intruder_period_s + 240
         else:
             seconds = 20.0 if seconds is None else seconds
-            fly = _fly(n, gcs_port, seconds, rate_hz, avoidance)
+            fly = _fly(n, gcs_port, seconds, rate_hz, avoidance, streams)
             budget = seconds + 180
         log_path = Path(tmp) / "emulator.log"
         with open(log_path, "w") as log:
@@ -131,6 +137,7 @@ def measure(n: int, seconds: float | None, rate_hz: float, scene: str = "grid", 
                 sim.wait()
         log_text = log_path.read_text()
         result["emulator_crashes"] = log_text.count("CRASH")
+        result["streams"] = streams
         if scene == "crossing":
             result["crash_log"] = [line for line in log_text.splitlines() if "CRASH" in line][:10]
     return result
@@ -159,8 +166,8 @@ def run(args: argparse.Namespace) -> int:
         if args.networks > 1:
             from bench.gcs_networks import measure_networks
 
-            results.append(measure_networks(n, args.networks, args.seconds, args.rate, args.avoidance))
+            results.append(measure_networks(n, args.networks, args.seconds, args.rate, args.avoidance, args.streams))
         else:
-            results.append(measure(n, args.seconds, args.rate, args.scene, args.avoidance))
+            results.append(measure(n, args.seconds, args.rate, args.scene, args.avoidance, args.streams))
     print(json.dumps({"results": results}))
     return 0

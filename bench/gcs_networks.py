@@ -50,7 +50,8 @@ def _disjoint_port_plans(n: int, k: int) -> list[tuple[int, int, int, int]]:
     return plans
 
 
-async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: float, avoidance: str) -> dict:
+async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: float, avoidance: str,
+                        streams: str) -> dict:
     from gcs.cli import _takeoff
     from gcs.control.consensus import Leader, Limits
     from gcs.control.formation import Formation
@@ -60,8 +61,8 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
     from gcs.ground_control import GroundControl
     from gcs.networks import NetworkSpec, check_networks
 
-    specs = [NetworkSpec(f"net{k}", f"udpin://127.0.0.1:{port}", sysid_offset=k * n, allowed=frozenset(range(1, n + 1)))
-             for k, port in enumerate(gcs_ports)]
+    specs = [NetworkSpec(f"net{k}", f"udpin://127.0.0.1:{port}", sysid_offset=k * n, allowed=frozenset(range(1, n + 1)),
+                         streams=streams) for k, port in enumerate(gcs_ports)]
     check_networks(specs)
     gcs = GroundControl()
     # Two emulator processes of a few hundred vehicles on a loaded machine answer commands seconds late
@@ -175,7 +176,8 @@ def _totals(per_network: list[dict], stats: list) -> dict:
     }
 
 
-def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: float, avoidance: str = "filter") -> dict:
+def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: float, avoidance: str = "filter",
+                     streams: str = "px4") -> dict:
     """`networks` emulator processes of n vehicles each (logs in a temporary directory) and this GCS."""
     seconds = 20.0 if seconds is None else seconds
     with tempfile.TemporaryDirectory(prefix="bench-gcs-networks-") as tmp:
@@ -190,7 +192,7 @@ def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: floa
                 sim.start()
                 sims.append(sim)
             t0 = time.monotonic()
-            fly = _fly_networks(n, [s.gcs_port for s in sims], seconds, rate_hz, avoidance)
+            fly = _fly_networks(n, [s.gcs_port for s in sims], seconds, rate_hz, avoidance, streams)
             result = asyncio.run(asyncio.wait_for(fly, seconds + 600 + 1.0 * n * networks))
             wall_s = round(time.monotonic() - t0, 1)
         finally:
@@ -199,4 +201,5 @@ def measure_networks(n: int, networks: int, seconds: float | None, rate_hz: floa
         for row, sim in zip(result["per_network"], sims, strict=True):
             row["emulator_crashes"] = sim.log().count("CRASH")
     result["total"]["emulator_crashes"] = sum(r["emulator_crashes"] for r in result["per_network"])
-    return {"vehicles": n * networks, "networks": networks, "vehicles_per_network": n, "wall_s": wall_s, **result}
+    return {"vehicles": n * networks, "networks": networks, "vehicles_per_network": n, "streams": streams,
+            "wall_s": wall_s, **result}

@@ -216,8 +216,9 @@ class FormationFlight:
 
     async def engage(self) -> None:
         """Ask for positions at the loop rate, stream 'stay here' setpoints, then switch to OFFBOARD."""
-        for s in self.sysids:
-            await self.gcs.set_message_rate(s, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.plan.rate_hz / self.time_scale)
+        hz = self.plan.rate_hz / self.time_scale
+        await asyncio.gather(*(self.gcs.set_message_rate(s, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, hz)
+                               for s in self.sysids))
         pos, vel, _ = self.measured()
         idx = np.arange(len(self.sysids))
         hold = pos.copy()

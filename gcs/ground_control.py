@@ -32,7 +32,7 @@ from .networks import NetworkSpec, read_signing_key
 from .parameters import AUTOPILOT, Parameters
 from .px4 import mode_numbers
 from .state import FleetState, VehicleState
-from .stream_watch import StreamWatch
+from .stream_watch import StreamWatch, stream_profile
 from .tlog import TlogWriter
 from .trust import SenderTrust
 from .upload_checks import check_items
@@ -124,7 +124,9 @@ class GroundControl:
         self.links: list[MavlinkLink] = []
         self.state = FleetState(self.now)
         self.trust = SenderTrust(self.now, allowed_vehicles)
-        self._waiters: list[_Waiter] = []
+        # Pending expect()s by (vehicle id, message type); vehicle 0: any. Looked up per message, so
+        # a thousand outstanding commands cost nothing on the 10,000 frames a second of a big fleet.
+        self._waiters: dict[tuple[int, str], list[_Waiter]] = {}
         self._heartbeat_hz = heartbeat_hz
         self._tasks: list[asyncio.Task] = []
         self._tlogs: list[TlogWriter] = []
@@ -143,15 +145,18 @@ class GroundControl:
     # -- links -------------------------------------------------------------------------------------
     async def connect(self, url: str, name: str | None = None, signing_key: bytes | None = None,
                       tlog_path: str | Path | None = None, sysid_offset: int = 0,
-                      allowed: Iterable[int] | None = None, heartbeat_hz: float | None = None) -> MavlinkLink:
+                      allowed: Iterable[int] | None = None, heartbeat_hz: float | None = None,
+                      streams: str = "px4") -> MavlinkLink:
         """Open a link. allowed: the system ids on it that may become vehicles (its own allow-list,
-        as vehicle ids offset + sysid; None: the ground station's allowed_vehicles)."""
+        as vehicle ids offset + sysid; None: the ground station's allowed_vehicles). streams: the
+        telemetry profile asked of its vehicles (gcs.stream_watch.STREAM_PROFILES)."""
         self._loop = asyncio.get_running_loop()
         name = name or url
         if any(lk.name == name for lk in self.links):
             raise GcsError(f"a link named {name!r} is already open")
         link = MavlinkLink(LinkUrl.parse(url), self._on_message, name=name, signing_key=signing_key,
-                           sysid_offset=sysid_offset, heartbeat_hz=heartbeat_hz or self._heartbeat_hz)
+                           sysid_offset=sysid_offset, heartbeat_hz=heartbeat_hz or self._heartbeat_hz,
+                           stream_rates=dict(stream_profile(streams)))
         if tlog_path is not None:
             link.tlog = TlogWriter(tlog_path)
         if allowed is not None:  # before the first datagram can arrive
@@ -177,7 +182,7 @@ class GroundControl:
         key = read_signing_key(spec) or signing_key
         return await self.connect(spec.url, name=spec.name, signing_key=key, tlog_path=spec.tlog,
                                   sysid_offset=spec.sysid_offset, allowed=spec.allowed,
-                                  heartbeat_hz=spec.heartbeat_hz)
+                                  heartbeat_hz=spec.heartbeat_hz, streams=spec.streams)
 
     def network_of(self, sysid: int) -> MavlinkLink | None:
         """The link whose allow-list carries this vehicle id (None when no link has its own list)."""
@@ -199,9 +204,10 @@ class GroundControl:
         for w in self._tlogs:
             w.close()
         self.links.clear()
-        for w in self._waiters:
-            if not w.future.done():
-                w.future.cancel()
+        for waiting in self._waiters.values():
+            for w in waiting:
+                if not w.future.done():
+                    w.future.cancel()
         self._waiters.clear()
 
     async def _heartbeats(self, link: MavlinkLink) -> None:
@@ -217,17 +223,21 @@ class GroundControl:
     async def _repair_streams(self) -> None:
         while True:
             await asyncio.sleep(1.0)
-            for vehicle, msgid, hz in self.streams.due(self.now()):
-                log.warning("vehicle %d: message %d stopped while its heartbeat goes on (a SET_MESSAGE_INTERVAL "
-                            "from another peer?): asking for it again at %.0f Hz", vehicle, msgid, hz)
-                self._tasks.append(asyncio.create_task(self._ask_stream(vehicle, msgid, hz)))
+            for ask in self.streams.due(self.now()):
+                if ask.stopped:
+                    log.warning("vehicle %d: message %d stopped while its heartbeat goes on (a SET_MESSAGE_INTERVAL "
+                                "from another peer?): asking for it again at %.1f Hz", ask.vehicle, ask.msgid, ask.hz)
+                self._tasks.append(asyncio.create_task(self._ask_stream(ask.vehicle, ask.msgid, ask.hz)))
             self._tasks = [t for t in self._tasks if not t.done()]
+            self._forget_finished_waiters()
 
     async def _ask_stream(self, vehicle: int, msgid: int, hz: float) -> None:
+        # One attempt: the watch itself asks again RETRY_S later if the rate did not change.
+        interval = -1 if hz <= 0 else int(1e6 / hz)
         try:
-            await self.set_message_rate(vehicle, msgid, hz)
+            await self.command(vehicle, M.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval, retries=0)
         except GcsError as exc:
-            log.warning("vehicle %d: message %d not asked for again (%s)", vehicle, msgid, exc)
+            log.debug("vehicle %d: message %d not asked for at %.1f Hz (%s)", vehicle, msgid, hz, exc)
 
     def _on_message(self, link: MavlinkLink, msg, addr) -> bool:
         """One parsed frame from a link; False if it was dropped (counted in self.trust.dropped):
@@ -238,19 +248,43 @@ class GroundControl:
         if problem is not None:
             self.trust.drop(problem, msg, link.name)
             return False
-        if msg.get_srcComponent() == AUTOPILOT:
-            self.streams.observe(link.sysid_offset + msg.get_srcSystem(), msg.get_type(), self.now())
-        if not self._waiters:
-            return True
-        sysid, kind, compid = msg.get_srcSystem(), msg.get_type(), msg.get_srcComponent()
-        for w in list(self._waiters):
-            if w.future.done():
-                self._waiters.remove(w)
-            elif ((w.sysid == sysid or w.sysid == 0) and kind in w.types
-                  and (w.component is None or w.component == compid) and (w.cond is None or w.cond(msg))):
-                w.future.set_result(msg)
-                self._waiters.remove(w)
+        if msg.get_srcComponent() == AUTOPILOT:  # the source system is already the vehicle id (gcs.links)
+            vehicle, kind = msg.get_srcSystem(), msg.get_type()
+            if kind == "HEARTBEAT" and link.stream_rates and vehicle not in self.streams.heartbeats:
+                for name, hz in link.stream_rates.items():  # first heard: the network's stream profile
+                    self.streams.want(vehicle, name, hz)
+            self.streams.observe(vehicle, kind, self.now())
+        if self._waiters:
+            self._resolve_waiters(msg)
         return True
+
+    def _resolve_waiters(self, msg) -> None:
+        sysid, kind, compid = msg.get_srcSystem(), msg.get_type(), msg.get_srcComponent()
+        for key in ((sysid, kind), (0, kind)):
+            waiting = self._waiters.get(key)
+            if not waiting:
+                continue
+            left = []
+            for w in waiting:
+                if w.future.done():
+                    continue
+                if (w.component is None or w.component == compid) and (w.cond is None or w.cond(msg)):
+                    w.future.set_result(msg)
+                else:
+                    left.append(w)
+            if left:
+                self._waiters[key] = left
+            else:
+                del self._waiters[key]
+
+    def _forget_finished_waiters(self) -> None:
+        """Drop the expect()s that timed out (their vehicle may never send that message)."""
+        for key in list(self._waiters):
+            left = [w for w in self._waiters[key] if not w.future.done()]
+            if left:
+                self._waiters[key] = left
+            else:
+                del self._waiters[key]
 
     def _link_for(self, sysid: int) -> MavlinkLink:
         v = self.state.vehicle(sysid)
@@ -275,7 +309,9 @@ class GroundControl:
         system); create it before sending the request."""
         fut = asyncio.get_running_loop().create_future()
         kinds = frozenset([types] if isinstance(types, str) else types)
-        self._waiters.append(_Waiter(sysid, kinds, cond, fut, component))
+        w = _Waiter(sysid, kinds, cond, fut, component)
+        for kind in kinds:
+            self._waiters.setdefault((sysid, kind), []).append(w)
         return fut
 
     async def wait_message(self, sysid: int, types, cond=None, timeout_s: float = 5.0):
@@ -446,8 +482,13 @@ class GroundControl:
                                   math.nan, lat_deg, lon_deg, alt_amsl_m, frame=M.MAV_FRAME_GLOBAL_INT)
 
     async def set_message_rate(self, sysid: int, msgid: int, hz: float):
+        """Ask for message `msgid` at `hz` (0: off); gcs.stream_watch then keeps it at that rate."""
         interval = -1 if hz <= 0 else int(1e6 / hz)
-        return await self.command(sysid, M.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
+        ack = await self.command(sysid, M.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
+        kind = getattr(M.mavlink_map.get(msgid), "msgname", None)
+        if kind is not None:
+            self.streams.want(sysid, kind, hz)
+        return ack
 
     # -- parameters --------------------------------------------------------------------------------
     async def get_param(self, sysid: int, name: str, timeout_s: float | None = None, retries: int | None = None,

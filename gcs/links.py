@@ -144,6 +144,7 @@ class MavlinkLink:
     bad_frames: int = 0
     bytes_in: int = 0
     tlog: object | None = None  # a TlogWriter
+    stream_rates: dict[str, float] = field(default_factory=dict)  # wanted Hz per message (gcs.stream_watch)
     # Called with every believed frame's wire bytes (gcs.forwarding relays them to QGroundControl).
     frame_listeners: list[Callable[[bytes], None]] = field(default_factory=list)
 

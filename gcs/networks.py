@@ -15,17 +15,23 @@ target_system. A frame on network B that claims system id 1 is therefore vehicle
 offset_B + 1, never network A's vehicle 1.
 
     --network NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]
+                      [,streams=PROFILE]
 
 IDS is the allow-list's form ('1-200', or '1-5,8': parts after allow= without '=' extend it).
+PROFILE names the telemetry rates asked of every vehicle (gcs.stream_watch.STREAM_PROFILES): `px4`
+(the default) leaves PX4's own, `lean` asks for what this station reads, for networks of a
+hundred vehicles or more.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from .stream_watch import STREAM_PROFILES
 from .trust import format_vehicle_ids, parse_vehicle_ids
 
 MAX_SYSID = 255  # one byte on the wire
@@ -34,7 +40,7 @@ MAX_VEHICLE_ID = 10_000
 MAX_SYSID_OFFSET = MAX_VEHICLE_ID - 250
 DEFAULT_HEARTBEAT_HZ = 1.0  # QGroundControl's; PX4's data-link-loss failsafe waits COM_DL_LOSS_T (10 s)
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
-_OPTIONS = ("sysid_offset", "allow", "signing_key_file", "heartbeat_hz", "tlog")
+_OPTIONS = ("sysid_offset", "allow", "signing_key_file", "heartbeat_hz", "tlog", "streams")
 
 
 class NetworkError(ValueError):
@@ -63,6 +69,7 @@ class NetworkSpec:
     signing_key_file: str | None = None
     heartbeat_hz: float = DEFAULT_HEARTBEAT_HZ
     tlog: str | None = None
+    streams: str = "px4"  # a gcs.stream_watch.STREAM_PROFILES name
 
     def __post_init__(self) -> None:
         if not _NAME.match(self.name):
@@ -72,10 +79,14 @@ class NetworkSpec:
         if not 0.2 <= self.heartbeat_hz <= 50.0:
             raise NetworkError(f"network {self.name}: heartbeat_hz {self.heartbeat_hz:g} is outside 0.2-50"
                                " (PX4's link-loss failsafe needs a heartbeat every few seconds)")
+        if self.streams not in STREAM_PROFILES:
+            raise NetworkError(f"network {self.name}: streams={self.streams!r} is not a stream profile"
+                               f" ({', '.join(STREAM_PROFILES)})")
 
     @classmethod
     def parse(cls, text: str) -> NetworkSpec:
-        """From NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]."""
+        """From NAME=URL[,sysid_offset=N][,allow=IDS][,signing_key_file=PATH][,heartbeat_hz=X][,tlog=PATH]
+        [,streams=PROFILE]."""
         name, sep, rest = text.strip().partition("=")
         if not sep or not rest:
             raise NetworkError(f"--network wants NAME=URL[,sysid_offset=N,...], got {text!r}")
@@ -108,13 +119,12 @@ class NetworkSpec:
             except ValueError as exc:
                 raise NetworkError(f"network {name}: {exc}") from None
         return cls(name.strip(), url.strip(), offset, allowed, options.get("signing_key_file") or None, heartbeat,
-                   options.get("tlog") or None)
+                   options.get("tlog") or None, options.get("streams") or "px4")
 
     def with_default_allowed(self, allowed: Iterable[int]) -> NetworkSpec:
         if self.allowed is not None:
             return self
-        return NetworkSpec(self.name, self.url, self.sysid_offset, frozenset(allowed), self.signing_key_file,
-                           self.heartbeat_hz, self.tlog)
+        return dataclasses.replace(self, allowed=frozenset(allowed))
 
     def vehicle_ids(self) -> frozenset[int]:
         """The vehicle ids this network's allow-list maps to."""
