@@ -67,6 +67,7 @@ async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance:
     await gcs.connect(f"udpin://127.0.0.1:{gcs_port}", streams=streams)
     try:
         ids = [v.sysid for v in await gcs.wait_for_vehicles(n, 60)][:n]
+        await gcs.wait_for_streams(ids, 60.0)  # a stream profile in force before the first command
         await _takeoff(gcs, ids, 12.0, 1.0)
         frame = FleetFrame.at_home_of(gcs.vehicle(ids[0]))
         start = np.array([frame.vehicle_origin(gcs.vehicle(s)) + gcs.vehicle(s).pos_ned_m for s in ids]).mean(axis=0)
@@ -94,6 +95,7 @@ async def _fly_crossing(n: int, gcs_port: int, seconds: float | None, rate_hz: f
     await gcs.connect(f"udpin://127.0.0.1:{gcs_port}", streams=streams)
     try:
         ids = [v.sysid for v in await gcs.wait_for_vehicles(n, 60)][:n]
+        await gcs.wait_for_streams(ids, 60.0)  # a stream profile in force before the first command
         return await fly_crossing(gcs, ids, CrossingScene.for_fleet(n), rate_hz, avoidance, seconds)
     finally:
         await gcs.close()

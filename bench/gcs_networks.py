@@ -80,6 +80,11 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
             return _not_flown(specs, links, groups, gcs, f"not every vehicle was ready: {exc}"[:300])
         ready_s = round(time.monotonic() - t0, 1)
         try:
+            await gcs.wait_for_streams(everyone, timeout_s=60.0)
+        except GcsError as exc:
+            return _not_flown(specs, links, groups, gcs, str(exc), ready_s)
+        streams_s = round(time.monotonic() - t0, 1)
+        try:
             await _takeoff(gcs, everyone, 12.0, 1.0)
         except GcsError as exc:  # reported with what each network's link carried, not raised
             return _not_flown(specs, links, groups, gcs, _short(str(exc)), ready_s)
@@ -120,7 +125,7 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
                                 "final_formation_error_m": round(float(err.max()), 3), **_link_figures(link, ids)})
         for flight in flights:
             await flight.disengage()
-        return {"flown": True, "ready_s": ready_s, "per_network": per_network, "total": _totals(per_network, stats)}
+        return {"flown": True, "ready_s": ready_s, "streams_settled_s": streams_s, "per_network": per_network, "total": _totals(per_network, stats)}
     finally:
         await gcs.close()
 

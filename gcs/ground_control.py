@@ -350,6 +350,18 @@ class GroundControl:
             await asyncio.sleep(0.05)
         raise GcsError(f"vehicles not ready after {timeout_s} s: have {[v.sysid for v in self.vehicles()]}")
 
+    async def wait_for_streams(self, sysids: Iterable[int], timeout_s: float = 30.0) -> None:
+        """Until every stream these vehicles' networks set a rate for (a stream profile, or
+        set_message_rate) arrives at about that rate (GcsError naming the others when time runs out).
+        On a big fleet, commands wait for this: the default 50 Hz streams drown their acknowledgements."""
+        ids = list(sysids)
+        deadline = self.now() + timeout_s
+        while unsettled := [s for s in ids if not self.streams.settled(s)]:
+            if self.now() > deadline:
+                raise GcsError(f"{len(unsettled)} vehicle(s) still send faster than asked after {timeout_s:.0f} s,"
+                               f" e.g. {unsettled[:5]}")
+            await asyncio.sleep(0.2)
+
     def subscribe(self, callback: Callable[[int, object], None], all_components: bool = False
                   ) -> Callable[[], None]:
         """Call callback(sysid, message) for every message from a vehicle's autopilot (all_components:

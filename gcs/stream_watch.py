@@ -73,10 +73,15 @@ class StreamRequest(NamedTuple):
     stopped: bool  # True: the stream stopped; False: it came far faster than wanted
 
 
+RATE_WINDOW_S = 2.0  # a stream's rate is its arrivals over windows this long (it follows a change at once)
+
+
 @dataclass
 class _Stream:
     last_s: float | None = None  # None: not heard yet
-    period_s: float | None = None  # smoothed interval between arrivals
+    period_s: float | None = None  # mean interval between arrivals over the last whole window
+    window_start_s: float | None = None
+    window_count: int = 0
     asked_s: float = -1e9
     wanted_hz: float | None = None  # what this station asked for (0: off); None: the autopilot's default
 
@@ -98,6 +103,16 @@ class StreamWatch:
         s = self.streams.get((vehicle, kind))
         return None if s is None else s.wanted_hz
 
+    def settled(self, vehicle: int) -> bool:
+        """Every stream this station set a rate for arrives at no more than TOO_FAST times that rate
+        (a stream not heard at all counts as settled: the vehicle may not send it)."""
+        for (v, _kind), s in self.streams.items():
+            if v != vehicle or not s.wanted_hz or s.last_s is None:
+                continue
+            if s.period_s is None or 1.0 / s.period_s > TOO_FAST * s.wanted_hz:
+                return False
+        return True
+
     def observe(self, vehicle: int, kind: str, now_s: float) -> None:
         if kind == "HEARTBEAT":
             self.heartbeats[vehicle] = now_s
@@ -107,10 +122,14 @@ class StreamWatch:
             if kind in WATCHED:
                 self.streams[(vehicle, kind)] = _Stream(now_s)
             return
-        if s.last_s is not None:
-            gap = now_s - s.last_s
-            if 0.0 < gap < STALE_S:  # a gap of a stopped stream is not its rate
-                s.period_s = gap if s.period_s is None else 0.9 * s.period_s + 0.1 * gap
+        if s.last_s is None or s.window_start_s is None or now_s - s.last_s >= STALE_S:
+            s.window_start_s, s.window_count = now_s, 0  # a gap of a stopped stream is not its rate
+        else:
+            s.window_count += 1
+            span = now_s - s.window_start_s
+            if span >= RATE_WINDOW_S:
+                s.period_s = span / s.window_count
+                s.window_start_s, s.window_count = now_s, 0
         s.last_s = now_s
 
     def due(self, now_s: float) -> list[StreamRequest]:
@@ -132,8 +151,8 @@ class StreamWatch:
             else:
                 continue
             s.asked_s = now_s
-            if not stopped:  # learn the new rate afresh, not from the old one's smoothing
-                s.period_s = None
+            if not stopped:  # learn the new rate afresh, not from arrivals before the request
+                s.period_s, s.window_start_s = None, None
             out.append(StreamRequest(vehicle, message_id(kind), min(max(hz, MIN_HZ), MAX_HZ), stopped))
         return out
 

@@ -121,3 +121,17 @@ def test_local_position_switched_off_comes_back(tmp_path):
         gap_s, requests = asyncio.run(scenario())
     assert requests >= 1
     print(f"LOCAL_POSITION_NED back {gap_s:.1f} s after it stopped ({requests} request(s))")
+
+
+def test_a_vehicle_is_settled_once_its_wanted_streams_arrive_at_about_their_rates():
+    w = StreamWatch()
+    w.want(3, "ATTITUDE", 2.0)
+    w.want(3, "VFR_HUD", 1.0)  # never sent by this vehicle: does not hold it up
+    _feed(w, 3.0, 50.0, kinds=("ATTITUDE",))
+    assert not w.settled(3)
+    assert len(w.due(3.0)) == 1  # asked down: its rate is learned afresh
+    _feed(w, 3.1, 50.0, kinds=("ATTITUDE",), t0=3.0)  # frames sent before the vehicle obeyed
+    _feed(w, 5.1, 2.0, kinds=("ATTITUDE",), t0=3.5)
+    assert not w.settled(3)  # the first window still holds the fast frames
+    _feed(w, 9.0, 2.0, kinds=("ATTITUDE",), t0=5.5)
+    assert w.settled(3) and w.settled(4)  # a vehicle with no wanted rates is settled
