@@ -125,7 +125,8 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
                                 "final_formation_error_m": round(float(err.max()), 3), **_link_figures(link, ids)})
         for flight in flights:
             await flight.disengage()
-        return {"flown": True, "ready_s": ready_s, "streams_settled_s": streams_s, "per_network": per_network, "total": _totals(per_network, stats)}
+        return {"flown": True, "ready_s": ready_s, "streams_settled_s": streams_s, "per_network": per_network,
+                "total": _totals(per_network, stats)}
     finally:
         await gcs.close()
 
