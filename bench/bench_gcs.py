@@ -78,10 +78,10 @@ async def _fly(n: int, gcs_port: int, seconds: float, rate_hz: float, avoidance:
                              avoidance=avoidance)
         flight = FormationFlight(gcs, ids, plan, frame)
         stats = await flight.run(seconds)
-        pos, _, _ = flight.measured()
-        err = np.linalg.norm(pos - flight.controller.slots(plan.reference(seconds)), axis=1)
+        err = flight.slot_errors_m(seconds)
         await flight.disengage()
-        return {"vehicles": n, **stats.summary(), "final_formation_error_m": round(float(err.max()), 3)}
+        return {"vehicles": n, **stats.summary(),
+                "final_formation_error_m": round(float(err.max()), 3) if len(err) else None}
     finally:
         await gcs.close()
 

@@ -118,11 +118,11 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
             return _not_flown(specs, links, groups, gcs, why, ready_s)
         per_network = []
         for spec, link, ids, flight, st in zip(specs, links, groups, flights, stats, strict=True):
-            pos, _, _ = flight.measured()
-            err = np.linalg.norm(pos - flight.controller.slots(flight.plan.reference(seconds)), axis=1)
+            err = flight.slot_errors_m(seconds)
             per_network.append({"network": spec.name, "sysid_offset": spec.sysid_offset,
                                 "vehicle_ids": f"{ids[0]}-{ids[-1]}", "vehicles": len(ids), **st.summary(),
-                                "final_formation_error_m": round(float(err.max()), 3), **_link_figures(link, ids)})
+                                "final_formation_error_m": round(float(err.max()), 3) if len(err) else None,
+                                **_link_figures(link, ids)})
         for flight in flights:
             await flight.disengage()
         return {"flown": True, "ready_s": ready_s, "streams_settled_s": streams_s, "per_network": per_network,
@@ -177,7 +177,9 @@ def _totals(per_network: list[dict], stats: list) -> dict:
         "tick_ms_p99": p99([x for s in stats for x in s.tick_ms]),
         "setpoint_age_ms_p99": p99([x for s in stats for x in s.setpoint_age_ms]),
         "min_separation_m": least("min_separation_m"),  # within each network's formation
-        "final_formation_error_m": max(r["final_formation_error_m"] for r in per_network),
+        "final_formation_error_m": max((r["final_formation_error_m"] for r in per_network
+                                        if r["final_formation_error_m"] is not None), default=None),
+        "dropped": sum(len(r["dropped"]) for r in per_network),
         "mavlink_received": sum(r["mavlink_received"] for r in per_network),
     }
 

@@ -168,6 +168,12 @@ class FormationFlight:
         self.safety = SafetyFilter(SafetyConfig(dt_s=dt, a_max_mps2=lim.horizontal_acc_max_mps2,
                                                 v_max_mps=lim.speed_max_mps), dim=2) if self.plan.safety else None
 
+    def slot_errors_m(self, t_s: float) -> np.ndarray:
+        """How far each vehicle still in the formation is from its slot at reference time t_s (the
+        controller keeps only those: a silent vehicle is dropped)."""
+        pos, _, _ = self.measured()
+        return np.linalg.norm(pos[self._active] - self.controller.slots(self.plan.reference(t_s)), axis=1)
+
     def measured(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fleet-frame positions (n, 3), velocities (n, 3), telemetry arrival times (n,)."""
         pos, vel, t = [], [], []
