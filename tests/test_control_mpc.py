@@ -306,3 +306,25 @@ def test_every_qp_backend_plans_the_same_as_tight_osqp(backend: str) -> None:
     assert np.allclose(plans[0], plans[1], atol=1e-3)
     with pytest.raises(ControlError):
         MpcConfig(qp_backend="quadprog")
+
+
+def test_a_reference_function_is_asked_only_for_the_replanned_uavs_and_plans_as_the_array() -> None:
+    # Three UAVs, a reference straight along +x at 3 m/s; UAV 2 is retired (not active).
+    pos = np.array([[0.0, 0.0], [0.0, 6.0], [0.0, -6.0]])
+    goal = pos + np.array([20.0, 0.0])
+    ts = np.arange(CFG.horizon + 1) * CFG.dt_s
+    ref_all = pos[:, None] + 3.0 * ts[None, :, None] * np.array([1.0, 0.0])
+    asked: list[np.ndarray] = []
+
+    def ref_of(idx: np.ndarray) -> np.ndarray:
+        asked.append(idx.copy())
+        return ref_all[idx]
+
+    active = np.array([True, True, False])
+    steps = []
+    for ref in (ref_all, ref_of):
+        ctl = EventTriggeredMpc(CFG, 3)
+        steps.append(ctl.step(pos, np.zeros((3, 2)), goal, 0.4, OBSTACLE, ref_pos_m=ref, active=active))
+    assert np.array_equal(np.concatenate(asked), [0, 1])  # each active UAV once (its wave), the retired never
+    assert np.array_equal(steps[0].u_mps2, steps[1].u_mps2)
+    assert np.array_equal(steps[0].u_ahead_mps2, steps[1].u_ahead_mps2)

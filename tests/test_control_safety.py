@@ -10,6 +10,7 @@ from scipy.optimize import LinearConstraint, minimize
 
 from gcs.control.barrier import (
     Obstacles,
+    PredictedObstacles,
     next_h,
     obstacle_distance,
     obstacle_h,
@@ -337,3 +338,20 @@ def test_norm_polygon_limits_hold_as_norms_and_rows_still_hold(seed: int) -> Non
     assert np.linalg.norm(box.u_mps2, axis=1).max() > 3.0 + 0.1
     with pytest.raises(ControlError):
         SafetyConfig(dt_s=dt, a_max_mps2=3.0, v_max_mps=5.0, norm_polygon_sides=3)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_predicted_obstacles_give_each_steps_distance_in_one_call(d: int) -> None:
+    rng = np.random.default_rng(d)
+    m, steps = 4, 6
+    obs = Obstacles(pos_m=rng.uniform(-5, 5, (m, d)), radius_m=rng.uniform(0.5, 2, m),
+                    vel_mps=rng.uniform(-2, 2, (m, d)), radius_rate_mps=rng.uniform(-0.5, 0.5, m),
+                    margin_m=rng.uniform(0, 0.5, m),
+                    z_min_m=np.zeros(m) if d == 3 else None, z_max_m=np.full(m, 3.0) if d == 3 else None)
+    ahead = PredictedObstacles.of(obs, 0.2, steps)
+    pts = rng.uniform(-6, 6, (7, steps, d))
+    idx = rng.integers(0, m, 7)
+    dist, grad = ahead.distance(pts, idx)
+    for k in range(steps):  # step k's obstacles are the set predicted k * dt ahead
+        want_d, want_g = obstacle_distance(pts[:, k], obs.predicted(0.2 * k), idx)
+        assert np.array_equal(dist[:, k], want_d) and np.array_equal(grad[:, k], want_g)
