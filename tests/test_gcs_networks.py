@@ -159,12 +159,14 @@ def test_network_spec_parsing_and_the_id_scheme():
     assert (spec.name, spec.url, spec.sysid_offset, spec.heartbeat_hz, spec.tlog) == (
         "east", "udpin://0.0.0.0:14551", 200, 2.0, "e.tlog")
     assert spec.allowed == {1, 2, 3, 7} and spec.vehicle_ids() == {201, 202, 203, 207}
+    assert spec.streams == "px4" and NetworkSpec.parse("w=udpin://0.0.0.0:1,streams=lean").streams == "lean"
     assert vehicle_id(200, 7) == 207 and network_sysid(200, 207) == 7 and network_sysid(200, 7) is None
     for bad, why in [("east", "NAME=URL"), ("east=udpin://0.0.0.0:1,sysid_offset=x", "invalid literal"),
                      ("east=udpin://0.0.0.0:1,offset=5", "unknown option 'offset'"),
                      ("east=udpin://0.0.0.0:1,sysid_offset=-1", "outside 0-9750"),
                      ("east=udpin://0.0.0.0:1,allow=0-3", "outside 1-254"),
-                     ("e st=udpin://0.0.0.0:1", "network name")]:
+                     ("e st=udpin://0.0.0.0:1", "network name"),
+                     ("east=udpin://0.0.0.0:1,streams=fast", "not a stream profile .px4, lean.")]:
         with pytest.raises(NetworkError, match=why):
             NetworkSpec.parse(bad)
 
@@ -271,7 +273,9 @@ def test_up_networks_and_serve_network_flags():
     specs = up_networks(up.parse_args(["--vehicles", "200", "--networks", "2"]))
     assert [(s.name, s.url, s.sysid_offset, min(s.vehicle_ids()), max(s.vehicle_ids())) for s in specs] == [
         ("net0", "udpin://0.0.0.0:14550", 0, 1, 200), ("net1", "udpin://0.0.0.0:14551", 200, 201, 400)]
-    assert [s.sysid_offset for s in up_networks(up.parse_args(["--vehicles", "5", "--networks", "3"]))] == [0, 100, 200]
+    small = up_networks(up.parse_args(["--vehicles", "5", "--networks", "3"]))
+    assert [s.sysid_offset for s in small] == [0, 100, 200]
+    assert {s.streams for s in specs} == {"lean"} and {s.streams for s in small} == {"px4"}  # 100 or more: lean
 
     serve = argparse.ArgumentParser()
     add_serve_arguments(serve)
