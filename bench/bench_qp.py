@@ -17,6 +17,10 @@ gcs.control.mpc_solver.MPC_QP_SETTINGS) and the recorded warm start. Per backend
   success_rate        the backend's own "converged" (OSQP: solved; DAQP: optimal; PIQP: solved)
 Reference: PIQP at eps 1e-10 (abs and rel), cross-checked against OSQP at 1e-10 with polishing:
 `reference_disagreement_max` is their largest relative objective difference.
+--condensed replays the same QPs with the states eliminated (condense(): the double integrator's
+positions and velocities are affine in the inputs, so 240 variables and 585 rows become 180
+variables (30 inputs, 15 slacks, 15 Theta, 120 omega) and 525 rows, denser); the reference and
+the checks are then on the condensed QPs, whose optimum is the recorded QP's (tested).
 Last line of stdout: one JSON object.
 """
 
@@ -104,6 +108,66 @@ def record(path: Path, scenes: int, rounds: int, seed: int, max_qps: int) -> dic
     return {**meta, "path": str(path), "bytes": path.stat().st_size}
 
 
+def _campaign_layout() -> tuple[Any, Any, np.ndarray]:
+    """The campaign MPC's config, its per-UAV QP layout (2-D) and the variables a condensed QP
+    keeps (u, s, Theta, omega, in that order)."""
+    from bench.bench_avoidance import UAV, mpc_config
+    from gcs.control.mpc_layout import QpLayout
+
+    cfg = mpc_config(UAV)
+    lay = QpLayout(cfg.horizon, 2, cfg.slots, cfg.polygon_sides)
+    return cfg, lay, np.concatenate([lay.ucol.ravel(), lay.scol, lay.tcol, lay.wcol.ravel()])
+
+
+def condensed_variables() -> np.ndarray:
+    """Which variables of a recorded QP its condensed QP keeps (in the condensed order)."""
+    return _campaign_layout()[2]
+
+
+def condense(problems: list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]]
+             ) -> list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]]:
+    """The recorded QPs with the states eliminated (exactly): p_{k+1} and v_{k+1} of the double
+    integrator are affine in the inputs, x = T z + t0(v_0) with z = (u, s, Theta, omega), so the
+    dynamics rows go and every row on a position or velocity becomes a row over the inputs of the
+    steps before it. One sparsity pattern for all (the structural one), as the solvers keep it."""
+    cfg, lay, keep = _campaign_layout()
+    first = problems[0][0]
+    if (lay.nv, lay.m) != (first.n, first.m):
+        raise SystemExit(f"bench qp --condensed: the corpus ({first.n} x {first.m}) is not this MPC's layout")
+    hor, dt = cfg.horizon, cfg.dt_s
+    t_map = np.zeros((lay.nv, keep.size))
+    t_map[keep, np.arange(keep.size)] = 1.0
+    for k in range(hor):  # p_{k+1} = (k+1) dt v0 + sum_i dt^2 (k - i + 1/2) u_i, v_{k+1} = v0 + dt sum_i u_i
+        for i in range(k + 1):
+            t_map[lay.pcol[k], lay.ucol[i] - lay.ucol[0, 0]] = dt * dt * (k - i + 0.5)
+            t_map[lay.vcol[k], lay.ucol[i] - lay.ucol[0, 0]] = dt
+    rows = np.setdiff1d(np.arange(lay.m), np.concatenate([lay.r_dp.ravel(), lay.r_dv.ravel()]))
+    pattern_a = sp.csc_matrix((sp.csc_matrix((np.ones(first.a.nnz), first.a.indices, first.a.indptr),
+                                             shape=first.a.shape)[rows] @ sp.csc_matrix(t_map != 0)) != 0)
+    pattern_a.sort_indices()
+    a_rows, a_cols = pattern_a.nonzero()
+    order = np.lexsort((a_rows, a_cols))
+    a_rows, a_cols = a_rows[order], a_cols[order]
+    out = []
+    p_cond = None
+    for prob, (x0, y0) in problems:
+        v0 = prob.l[lay.r_dv[0]]
+        t0 = np.zeros(lay.nv)
+        t0[lay.pcol] = (np.arange(1, hor + 1)[:, None] * dt) * v0[None]
+        t0[lay.vcol] = v0[None]
+        p_full = prob.p_full()
+        if p_cond is None:  # P is the same for every QP of the corpus
+            p_cond = sp.csc_matrix(np.triu(t_map.T @ (p_full @ t_map)))
+        a_dense = prob.a[rows].toarray()
+        a_cond = (a_dense @ t_map)[a_rows, a_cols]
+        shift = a_dense @ t0
+        a = sp.csc_matrix((a_cond, pattern_a.indices, pattern_a.indptr), shape=pattern_a.shape)
+        a.indices, a.indptr = pattern_a.indices, pattern_a.indptr  # one pattern to the solvers
+        q = t_map.T @ (p_full @ t0 + prob.q)
+        out.append((QpProblem(p_cond, q, a, prob.l[rows] - shift, prob.u[rows] - shift), (x0[keep], y0[rows])))
+    return out
+
+
 def mpc_settings(backend: str) -> dict[str, Any]:
     """The settings the campaign's MPC solves with on this backend."""
     from bench.bench_avoidance import UAV, mpc_config
@@ -161,6 +225,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=2, help="with --record")
     p.add_argument("--seed", type=int, default=5, help="with --record")
     p.add_argument("--max-qps", type=int, default=300, help="with --record: QPs kept")
+    p.add_argument("--condensed", action="store_true",
+                   help="replay the QPs with the states eliminated (inputs, slacks, Theta, omega only)")
     p.add_argument("--json", action="store_true")
 
 
@@ -174,9 +240,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     corpus = Corpus.load(Path(args.corpus))
     problems = corpus.problems(args.limit)
+    if args.condensed:
+        problems = condense(problems)
     f_ref, disagreement = reference(problems)
-    report: dict[str, Any] = {"corpus": Path(args.corpus).name, "qps": len(problems), "n": corpus.meta["n"],
-                              "m": corpus.meta["m"], "reference": REFERENCE[0],
+    report: dict[str, Any] = {"corpus": Path(args.corpus).name, "qps": len(problems), "condensed": bool(args.condensed),
+                              "n": problems[0][0].n, "m": problems[0][0].m, "reference": REFERENCE[0],
                               "reference_disagreement_max": float(f"{disagreement:.3g}"),
                               "backends": {b: replay(b, problems, f_ref) for b in backends}}
     if not args.json:

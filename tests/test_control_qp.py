@@ -78,3 +78,18 @@ def test_bench_qp_replays_a_slice_into_one_json_object(capsys: pytest.CaptureFix
         assert 0 < r["time_us_p50"] <= r["time_us_p99"] and 0.0 <= r["success_rate"] <= 1.0
     assert report["backends"]["piqp"]["objective_gap_max"] < 1e-6  # the exact methods hit the optimum
     assert report["backends"]["daqp"]["objective_gap_max"] < 1e-6
+
+
+def test_the_condensed_qps_have_the_recorded_qps_optimum(recorded: list, reference: list) -> None:
+    # bench qp --condensed eliminates the states; the full optimum's inputs, slacks, Theta and omega
+    # must be feasible there and optimal (the objectives differ by a constant only).
+    condensed = bench_qp.condense(recorded[:4])
+    solver = make_solver(*bench_qp.REFERENCE)
+    for (prob, _), (full, _), ref in zip(condensed, recorded[:4], reference[:4], strict=True):
+        assert prob.n < full.n and prob.m < full.m
+        res = solver.solve(prob)
+        assert res.success
+        keep = bench_qp.condensed_variables()
+        z_full = ref.x[keep]
+        assert prob.violation(z_full) < 1e-6
+        assert abs(prob.objective(z_full) - prob.objective(res.x)) <= 1e-6 * max(1.0, abs(prob.objective(res.x)))
