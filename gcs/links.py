@@ -44,6 +44,7 @@ log = logging.getLogger("gcs.links")
 GCS_SYSID = 255
 GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER
 MAX_SENDER_PARSERS = 256
+READ_BATCH = 512
 
 _URL = re.compile(r"^(?P<scheme>udpin|udpout|udp|serial)://(?P<rest>.*)$")
 
@@ -152,7 +153,9 @@ class MavlinkLink:
         self.name = self.name or str(self.url)
         self._encoder = M.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
         self._parsers: OrderedDict[tuple, M.MAVLink] = OrderedDict()  # least recently heard first
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.send_dropped = 0  # datagrams the socket's full send buffer refused
         self._serial = None
         self._serial_task: asyncio.Task | None = None
         # One signing state for the whole link, as the C library keeps one per channel: every
@@ -171,8 +174,9 @@ class MavlinkLink:
         if u.scheme == "serial":
             await self._open_serial()
             return
-        sock = udp_socket(u, "", receive_buffer=1 << 21)
-        self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
+        self._sock = udp_socket(u, "", receive_buffer=1 << 22)
+        self._loop = loop
+        loop.add_reader(self._sock.fileno(), self._drain_socket)
         if u.scheme == "udpout":
             self.peers[0] = (u.host, u.port)  # every system lives behind the fixed remote
 
@@ -197,9 +201,11 @@ class MavlinkLink:
                 await asyncio.sleep(0.005)
 
     def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
         if self._serial_task is not None:
             self._serial_task.cancel()
         if self._serial is not None:
@@ -209,11 +215,28 @@ class MavlinkLink:
 
     @property
     def local_port(self) -> int | None:
-        if self._transport is None:
+        if self._sock is None:
             return None
-        return self._transport.get_extra_info("sockname")[1]
+        return self._sock.getsockname()[1]
 
     # -- traffic -------------------------------------------------------------------------------
+    def _drain_socket(self) -> None:
+        """Read what the socket holds, up to READ_BATCH datagrams per wake-up: one event-loop turn
+        per datagram costs as much again as parsing it when a few hundred vehicles stream."""
+        sock = self._sock
+        for _ in range(READ_BATCH):
+            if sock is None:
+                return
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # an ICMP error of an earlier send (port unreachable): not ours to read
+                log.debug("%s: %s", self.name, exc)
+                continue
+            self.datagram(data, addr)
+            sock = self._sock  # a handler may have closed the link
+
     def datagram(self, data: bytes, addr: tuple) -> None:
         self.bytes_in += len(data)
         parser = self._parsers.get(addr)
@@ -224,15 +247,27 @@ class MavlinkLink:
                 self._parsers.popitem(last=False)
             parser = new_parser(GCS_SYSID, GCS_COMPID, self.signing)
             self._parsers[addr] = parser
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:
-            self.bad_frames += 1
-            return
-        if self.url.scheme != "serial" and parser.buf_len():
-            # A datagram carries whole frames: a truncated one must not swallow the sender's next.
-            discard_partial_frame(parser)
-            self.bad_frames += 1
+        frames = split_frames(data) if self.url.scheme != "serial" and not parser.buf_len() else None
+        if frames is not None:  # the usual datagram: whole frames, decoded without the byte-wise parser
+            msgs = []
+            for frame in frames:
+                if frame[0] == M.PROTOCOL_MARKER_V2 and frame[2] & ~M.MAVLINK_IFLAG_SIGNED:
+                    self.bad_frames += 1  # incompatibility flags this parser does not know
+                    continue
+                try:
+                    msgs.append(parser.decode(bytearray(frame)))
+                except Exception:  # a CRC, signature or length the parser refuses
+                    self.bad_frames += 1
+        else:
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except Exception:
+                self.bad_frames += 1
+                return
+            if self.url.scheme != "serial" and parser.buf_len():
+                # A datagram carries whole frames: a truncated one must not swallow the sender's next.
+                discard_partial_frame(parser)
+                self.bad_frames += 1
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self.bad_frames += 1
@@ -291,13 +326,37 @@ class MavlinkLink:
             if self._serial is not None:
                 self._serial.write(frame)
                 sent = True
-            elif self._transport is not None:
-                self._transport.sendto(frame, addr)
-                sent = True
+            elif self._sock is not None:
+                try:
+                    self._sock.sendto(frame, addr)
+                    sent = True
+                except (BlockingIOError, InterruptedError):
+                    self.send_dropped += 1  # UDP: a full send buffer loses the datagram; requests retry
+                except OSError as exc:
+                    log.debug("%s: send to %s: %s", self.name, addr, exc)
         return sent
 
     def knows(self, sysid: int) -> bool:
         return sysid in self.peers or 0 in self.peers
+
+
+def split_frames(data: bytes) -> list[bytes] | None:
+    """The MAVLink frames a datagram consists of, cut by their length bytes; None unless it is exactly
+    whole frames (then the byte-wise parser sorts out what it holds)."""
+    frames = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] == M.PROTOCOL_MARKER_V2 and i + 3 <= n:
+            size = M.HEADER_LEN_V2 + 2 + data[i + 1] + (M.MAVLINK_SIGNATURE_BLOCK_LEN if data[i + 2] & 1 else 0)
+        elif data[i] == M.PROTOCOL_MARKER_V1 and i + 2 <= n:
+            size = M.HEADER_LEN_V1 + 2 + data[i + 1]
+        else:
+            return None
+        if i + size > n:
+            return None
+        frames.append(data[i:i + size])
+        i += size
+    return frames
 
 
 def discard_partial_frame(parser: M.MAVLink) -> None:
@@ -306,14 +365,3 @@ def discard_partial_frame(parser: M.MAVLink) -> None:
     parser.buf_index = 0
     parser.expected_length = M.HEADER_LEN_V1 + 2
     parser.have_prefix_error = False
-
-
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, link: MavlinkLink):
-        self.link = link
-
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self.link.datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP unreachable and the like
-        log.debug("%s: %s", self.link.name, exc)

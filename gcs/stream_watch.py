@@ -90,6 +90,7 @@ class _Stream:
 class StreamWatch:
     streams: dict[tuple[int, str], _Stream] = field(default_factory=dict)
     heartbeats: dict[int, float] = field(default_factory=dict)
+    wanted_by_vehicle: dict[int, dict[str, _Stream]] = field(default_factory=dict)  # the streams with a wanted rate
     requests: int = 0  # streams asked for again (stopped ones), in all
     slowdowns: int = 0  # streams asked down to their wanted rate, in all
 
@@ -98,6 +99,7 @@ class StreamWatch:
         message_id(kind)
         s = self.streams.setdefault((vehicle, kind), _Stream())
         s.wanted_hz = max(hz, 0.0)
+        self.wanted_by_vehicle.setdefault(vehicle, {})[kind] = s
 
     def wanted(self, vehicle: int, kind: str) -> float | None:
         s = self.streams.get((vehicle, kind))
@@ -106,8 +108,8 @@ class StreamWatch:
     def settled(self, vehicle: int) -> bool:
         """Every stream this station set a rate for arrives at no more than TOO_FAST times that rate
         (a stream not heard at all counts as settled: the vehicle may not send it)."""
-        for (v, _kind), s in self.streams.items():
-            if v != vehicle or not s.wanted_hz or s.last_s is None:
+        for s in self.wanted_by_vehicle.get(vehicle, {}).values():
+            if not s.wanted_hz or s.last_s is None:
                 continue
             if s.period_s is None or 1.0 / s.period_s > TOO_FAST * s.wanted_hz:
                 return False
@@ -160,3 +162,4 @@ class StreamWatch:
         for key in [k for k in self.streams if k[0] == vehicle]:
             del self.streams[key]
         self.heartbeats.pop(vehicle, None)
+        self.wanted_by_vehicle.pop(vehicle, None)
