@@ -25,6 +25,7 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.signing import SignedMAVLink, sign_frame
+from gcs.wire import frame_v2
 
 from . import offboard_input, streams
 from . import telemetry as tm
@@ -152,7 +153,7 @@ class Endpoint:
     def send_hot(self, payload: bytes, msgid: int) -> None:
         """A pre-packed autopilot payload (streams.HotPayloads), framed without pymavlink."""
         enc = self.encoder
-        buf = streams.frame_v2(payload, msgid, streams.HOT[msgid], enc.seq, self.sysid, 1)
+        buf = frame_v2(payload, msgid, streams.HOT[msgid], enc.seq, self.sysid, 1)
         if self.signing.sign_outgoing:
             buf = sign_frame(buf, streams.HOT[msgid], self.signing)
         enc.seq = (enc.seq + 1) % 256

@@ -13,17 +13,16 @@ per frame: the state does not change in between.
 
 With up to 250 vehicles and about 300 messages per vehicle per second, pymavlink's message
 objects cost too much for the three 50 Hz streams; `HotPayloads` packs their payloads for the
-whole fleet at once with numpy and `frame_v2` wraps one in a MAVLink 2 frame (what
+whole fleet at once with numpy and `gcs.wire.frame_v2` wraps one in a MAVLink 2 frame (what
 pymavlink's pack would produce, byte for byte: tests/test_sim_protocol_px4.py checks).
 """
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
-from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.wire import trim_payload
 
 M = mavlink
 GCS = "normal"
@@ -66,27 +65,12 @@ ALL_STREAMED = frozenset(mid for table in STREAMS.values() for mid in table)
 # Built from the vehicle alone (no frame snapshot).
 NO_SNAPSHOT = frozenset({"heartbeat", "extended_sys_state", "mission_current"})
 
-_HEADER = struct.Struct("<BBBBBBBHB")
-_CRC = struct.Struct("<H")
-_crc = crc16.mcrf4xx
-
-
-def frame_v2(payload: bytes, msgid: int, crc_extra: int, seq: int, sysid: int, compid: int) -> bytes:
-    """An unsigned MAVLink 2 frame; `payload` must already have its trailing zeros trimmed."""
-    head = _HEADER.pack(253, len(payload), 0, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
-    body = head[1:] + payload
-    return head[:1] + body + _CRC.pack(_crc(body + bytes((crc_extra,)), 0xFFFF))
 
 
 def _trimmed(rows: np.ndarray) -> list[bytes]:
     """Per-row payload bytes with MAVLink 2's trailing-zero truncation (one byte at least)."""
     raw, size = rows.tobytes(), rows.dtype.itemsize
-    out = []
-    for k in range(0, len(raw), size):
-        chunk = raw[k:k + size]
-        t = chunk.rstrip(b"\0")
-        out.append(t if t else chunk[:1])
-    return out
+    return [trim_payload(raw[k:k + size]) for k in range(0, len(raw), size)]
 
 
 _LPN = np.dtype([("t", "<u4"), ("p", "<f4", 3), ("v", "<f4", 3)])

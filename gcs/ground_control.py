@@ -20,6 +20,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +59,12 @@ EXCHANGE_TIMEOUT_S = 0.35
 # last item (PX4 acknowledges that one again); any other item PX4 asks for again itself.
 ITEM_GUARD_S = 0.15
 EXCHANGE_ATTEMPTS = 15
+
+
+# SET_POSITION_TARGET_LOCAL_NED's payload in wire order: time_boot_ms, x y z, vx vy vz, afx afy afz, yaw,
+# yaw_rate, type_mask, target_system, target_component, coordinate_frame.
+_SETPOINT = struct.Struct(M.MAVLink_set_position_target_local_ned_message.unpacker.format)
+_SETPOINT_CRC_EXTRA = M.MAVLink_set_position_target_local_ned_message.crc_extra
 
 
 def rtl_layer_m(k: int, base_alt_m: float, layer_m: float = 5.0) -> float:
@@ -701,6 +708,8 @@ class GroundControl:
         if math.isnan(yaw_rad):
             mask |= 1024
         mask |= 2048  # no yaw rate
-        self.send(sysid, M.MAVLink_set_position_target_local_ned_message(
-            time_boot_ms, sysid, 1, M.MAV_FRAME_LOCAL_NED, mask, *pos, *vel, *acc,
-            0.0 if math.isnan(yaw_rad) else yaw_rad, 0.0))
+        link = self._link_for(sysid)
+        # Packed straight into its wire order (gcs.wire): the loop sends one per vehicle per tick.
+        payload = _SETPOINT.pack(time_boot_ms, *pos, *vel, *acc, 0.0 if math.isnan(yaw_rad) else yaw_rad, 0.0,
+                                 mask, link.wire_sysid(sysid), 1, M.MAV_FRAME_LOCAL_NED)
+        link.send_payload(sysid, M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, _SETPOINT_CRC_EXTRA, payload)

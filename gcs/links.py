@@ -37,7 +37,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .errors import LinkError  # noqa: E402
 from .networks import DEFAULT_HEARTBEAT_HZ, network_sysid, vehicle_id  # noqa: E402
-from .signing import GCS_MAX_STREAMS, SigningError, new_parser, new_signing  # noqa: E402
+from .signing import GCS_MAX_STREAMS, SigningError, new_parser, new_signing, sign_frame  # noqa: E402
+from .wire import frame_v2, trim_payload  # noqa: E402
 
 M = mavlink
 log = logging.getLogger("gcs.links")
@@ -300,10 +301,7 @@ class MavlinkLink:
         naming that vehicle goes out as its system id on this network."""
         target = getattr(msg, "target_system", None)
         if sysid != 0 and target == sysid and self.sysid_offset:
-            wire = network_sysid(self.sysid_offset, sysid)
-            if wire is None:
-                raise LinkError(f"vehicle {sysid} is not on network {self.name} (sysid_offset {self.sysid_offset})")
-            msg.target_system = wire
+            msg.target_system = self.wire_sysid(sysid)
             try:
                 buf = msg.pack(self._encoder)
             finally:
@@ -312,6 +310,23 @@ class MavlinkLink:
             buf = msg.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
         return self.send_raw(sysid, buf)
+
+    def send_payload(self, sysid: int, msgid: int, crc_extra: int, payload: bytes) -> bool:
+        """Send a payload packed elsewhere (gcs.wire: the offboard setpoints) in a frame of this link's
+        sequence and signing, to the address vehicle `sysid` was heard from. Its target_system must
+        already be the vehicle's own system id on this network."""
+        frame = frame_v2(trim_payload(payload), msgid, crc_extra, self._encoder.seq, GCS_SYSID, GCS_COMPID)
+        if self.signing.sign_outgoing:
+            frame = sign_frame(frame, crc_extra, self.signing)
+        self._encoder.seq = (self._encoder.seq + 1) % 256
+        return self.send_raw(sysid, frame)
+
+    def wire_sysid(self, vehicle: int) -> int:
+        """The system id vehicle id `vehicle` has on this network (LinkError if none)."""
+        wire = network_sysid(self.sysid_offset, vehicle)
+        if wire is None:
+            raise LinkError(f"vehicle {vehicle} is not on network {self.name} (sysid_offset {self.sysid_offset})")
+        return wire
 
     def send_raw(self, sysid: int, frame: bytes) -> bool:
         """Send a frame packed elsewhere (a forwarded GCS's), byte for byte, to the address vehicle

@@ -95,3 +95,52 @@ def test_geojson_obstacle_map_in_the_fleet_frame(tmp_path):
         load_geojson({"type": "FeatureCollection", "features": [{"geometry": {"type": "LineString"}}]}, frame)
     with pytest.raises(GcsError):
         load_geojson({"type": "Feature"}, frame)
+
+
+@pytest.mark.parametrize("key", [None, KEY])
+def test_a_setpoint_packed_on_the_fast_path_is_the_frame_pymavlink_packs(key):
+    """send_position_target packs its payload itself (gcs.wire); the bytes must be pymavlink's, signed
+    or not, with the vehicle's own system id on its network as target_system."""
+    async def scenario() -> tuple[list[bytes], list[bytes]]:
+        gcs = GroundControl()
+        try:
+            link = await gcs.connect("udpin://127.0.0.1:0", signing_key=key, sysid_offset=200, allowed=[7])
+            link.peers[207] = ("127.0.0.1", 9)
+            sent: list[bytes] = []
+            link.send_raw = lambda sysid, frame: sent.append(frame) or True
+            reference = m.MAVLink(None, srcSystem=255, srcComponent=m.MAV_COMP_ID_MISSIONPLANNER)
+            if key is not None:
+                reference.signing.secret_key, reference.signing.sign_outgoing = key, True
+                reference.signing.link_id = link.signing.link_id
+            expected = []
+            for k, (pos, vel, acc, yaw) in enumerate([((1.5, -2.0, -12.0), (0.5, 0.0, 0.0), (0.0, 0.25, 0.0), 0.3),
+                                                     ((0.0, 0.0, 0.0), None, None, float("nan"))]):
+                link._encoder.seq = reference.seq = 40 + k
+                if key is not None:
+                    reference.signing.timestamp = link.signing.timestamp
+                gcs.send_position_target(207, pos, vel, acc, yaw, time_boot_ms=1234 + k)
+                mask = (0 if vel is not None else 0b111000) | (0 if acc is not None else 0b111000000) | 2048
+                mask |= 1024 if yaw != yaw else 0
+                msg = m.MAVLink_set_position_target_local_ned_message(
+                    1234 + k, 7, 1, m.MAV_FRAME_LOCAL_NED, mask, *pos, *(vel or (0.0,) * 3), *(acc or (0.0,) * 3),
+                    0.0 if yaw != yaw else yaw, 0.0)
+                expected.append(bytes(msg.pack(reference)))
+            return sent, expected
+        finally:
+            await gcs.close()
+
+    sent, expected = asyncio.run(scenario())
+    assert len(sent) == len(expected) == 2
+    if key is None:
+        assert sent == expected
+        return
+    # Signed: the signature's timestamp follows the clock, so compare what a keyed receiver reads.
+    receiver = m.MAVLink(None)
+    receiver.signing.secret_key = key
+    receiver.robust_parsing = True
+    got = [receiver.parse_char(bytearray(frame)) for frame in sent]
+    want = [m.MAVLink(None).decode(bytearray(frame)) for frame in expected]
+    assert [g.get_type() for g in got] == ["SET_POSITION_TARGET_LOCAL_NED"] * 2
+    assert all(g.get_signed() for g in got)
+    assert [g.to_dict() for g in got] == [w.to_dict() for w in want]
+    assert [g.get_seq() for g in got] == [w.get_seq() for w in want]

@@ -20,7 +20,8 @@ from autopilot_sim import telemetry as tm  # noqa: E402
 from autopilot_sim.fleet import Fleet, FleetConfig  # noqa: E402
 from autopilot_sim.mavlink_server import SimServer  # noqa: E402
 from autopilot_sim.ports import free_local_port_plan, free_port_plan  # noqa: E402
-from autopilot_sim.streams import HOT, frame_v2  # noqa: E402
+from autopilot_sim.streams import HOT  # noqa: E402
+from gcs.wire import frame_v2  # noqa: E402
 
 
 def _sock(port: int) -> socket.socket:
