@@ -67,18 +67,25 @@ class Endpoint:
 
     def __init__(self, name: str, sysid: int, default_remote: tuple[str, int], bind_host: str,
                  clock: Callable[[], float] = time.monotonic, bind_port: int = 0, mode: str = streams.GCS,
-                 signing: M.MAVLinkSigning | None = None):
+                 signing: M.MAVLinkSigning | None = None, avoid_ports: frozenset[int] = frozenset()):
+        """bind_port 0: an ephemeral port, never one of avoid_ports (the fleet's destinations: a vehicle
+        bound to another's API port would hear, and forward, that vehicle's offboard traffic)."""
         self.name = name
         self.sysid = sysid
         self.mode = mode
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
-        try:
-            self.sock.bind((bind_host, bind_port))
-        except OSError as exc:
+        for _attempt in range(32):
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.setblocking(False)
+            try:
+                self.sock.bind((bind_host, bind_port))
+            except OSError as exc:
+                self.sock.close()
+                raise SimError(f"system {sysid}: cannot bind its {name} link to UDP {bind_host}:{bind_port} ({exc});"
+                               " another emulator or PX4 SITL holds it? --local-port-base 0 binds ephemeral ports"
+                               ) from exc
+            if bind_port or self.sock.getsockname()[1] not in avoid_ports:
+                break
             self.sock.close()
-            raise SimError(f"system {sysid}: cannot bind its {name} link to UDP {bind_host}:{bind_port} ({exc});"
-                           " another emulator or PX4 SITL holds it? --local-port-base 0 binds ephemeral ports") from exc
         self.default_remote = default_remote
         self.peers: dict[tuple[str, int], float] = {}
         self.seen: set[tuple[int, int]] = set()  # (sysid, compid) heard here, for forwarding
@@ -464,7 +471,9 @@ class SimServer:
     local_port_base = (gcs, api): vehicle k binds its GCS link to gcs+k and its offboard link
     to api+k (PX4 SITL: 18570, 14580; ports.PX4_LOCAL_PORT_BASE); 0 binds ephemeral ports. A
     local port that is also a destination of the plan (above 30 vehicles the API ports
-    14550+k reach 14580) is bound ephemeral instead, so no vehicle hears another's telemetry.
+    14550+k reach 14580) is bound ephemeral instead, and no ephemeral port is one of the plan's
+    destinations (API ports in the kernel's ephemeral range are common in tests and benchmarks), so
+    no vehicle hears another's telemetry.
     payload=False leaves the payload component to a separate `uavcluster payload` process.
     """
 
@@ -506,9 +515,9 @@ class SimServer:
                 signing = VehicleSigning(v.sysid, signing_key, signing_dir)
                 eps = [
                     Endpoint("api", v.sysid, (api_host, ports[k]), bind_host, self.clock, local(api_local, k),
-                             streams.ONBOARD, signing.link_signing(1)),
+                             streams.ONBOARD, signing.link_signing(1), frozenset(remotes)),
                     Endpoint("gcs", v.sysid, (gcs_host, gcs_port), bind_host, self.clock, local(gcs_local, k),
-                             streams.GCS, signing.link_signing(0)),
+                             streams.GCS, signing.link_signing(0), frozenset(remotes)),
                 ]
                 self.links.append(VehicleLink(self, v, eps, payload=payload, signing=signing))
         except SimError:

@@ -456,3 +456,18 @@ def test_acceleration_setpoints_hold_the_velocity_limits_in_both_plants():
     # The pushing part fades over 0.5 m/s centred on the limit: a few tenths of a m/s past it at most.
     assert 3.0 <= horizontal <= 5.4, horizontal  # before: 9.8 m/s, at the tilt limit
     assert 2.5 <= climb <= 3.4, climb  # before: 9.1 m/s
+
+
+def test_an_ephemeral_vehicle_port_is_never_one_of_the_fleets_destinations():
+    """A vehicle bound to another vehicle's API port hears its offboard traffic and forwards it to its
+    own GCS link (seen as frames from foreign senders): ephemeral binds skip the fleet's destinations.
+    Half of the kernel's ephemeral range is forbidden here, so 40 unguarded binds would hit it."""
+    low, high = (int(x) for x in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+    forbidden = frozenset(range(low + (low % 2), high + 1, 2))  # every even port
+    endpoints = [Endpoint("gcs", 1, ("127.0.0.1", 9), "127.0.0.1", avoid_ports=forbidden) for _ in range(40)]
+    try:
+        ports = [ep.sock.getsockname()[1] for ep in endpoints]
+    finally:
+        for ep in endpoints:
+            ep.sock.close()
+    assert not set(ports) & forbidden and len(set(ports)) == 40
