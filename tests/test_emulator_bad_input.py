@@ -12,6 +12,7 @@ import os
 import socket
 import time
 from collections import Counter
+from pathlib import Path
 
 import pytest
 
@@ -462,7 +463,7 @@ def test_an_ephemeral_vehicle_port_is_never_one_of_the_fleets_destinations():
     """A vehicle bound to another vehicle's API port hears its offboard traffic and forwards it to its
     own GCS link (seen as frames from foreign senders): ephemeral binds skip the fleet's destinations.
     Half of the kernel's ephemeral range is forbidden here, so 40 unguarded binds would hit it."""
-    low, high = (int(x) for x in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+    low, high = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
     forbidden = frozenset(range(low + (low % 2), high + 1, 2))  # every even port
     endpoints = [Endpoint("gcs", 1, ("127.0.0.1", 9), "127.0.0.1", avoid_ports=forbidden) for _ in range(40)]
     try:
