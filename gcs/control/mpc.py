@@ -10,7 +10,7 @@ UAV's own start (metres of motion, so OSQP's tolerances mean the same far from t
          D-CBF  h_j(x_{k+1}) + s_k >= omega_kj (1 - gamma) h_ref,kj,  0 <= omega_kj <= 1   (eq 33/35)
          CLF    V(x_{k+1}) <= (1 - alpha) V(x_k) + Theta_k,  Theta_k >= 0,  s_k >= 0
 
-Why this shape (measured, see bench/bench_avoidance.py):
+Why this shape (measured on bench avoidance, see bench/avoidance_methods.py):
   * The drive to the goal is a tracking cost to a reference r_k in metres: a carrot that leaves
     the UAV's position towards the goal at cruise speed (or a caller-given path). The paper's CLF
     V = ||p - p_goal||^2 is kept as the relaxed constraint with its Theta, but normalised by its
