@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .control.barrier import Obstacles
 from .control.consensus import ConsensusFormation, ConsensusGains, Leader, Limits, ReferenceState
 from .control.formation import Formation
+from .control.geometry import nearest_distance
 from .control.graph import Graph
 from .control.safety import SafetyConfig, SafetyFilter
 from .control.tracking import TrackingIntegrator
@@ -352,10 +353,7 @@ class FormationFlight:
         sent = self.gcs.now()
         self.stats.setpoint_age_ms.extend(((sent - seen[idx]) * 1e3).tolist())
         # The record is of measured positions (each at its own sample time), not of the extrapolation.
-        if len(idx) > 1:
-            d = np.linalg.norm(measured_p[:, None, :2] - measured_p[None, :, :2], axis=2)
-            off_diag = d[~np.eye(len(idx), dtype=bool)]
-            self.stats.min_separation_m = min(self.stats.min_separation_m, float(off_diag.min()))
+        self.stats.min_separation_m = min(self.stats.min_separation_m, nearest_distance(measured_p[:, :2]))
         if obstacles is not None:
             clearance = (np.linalg.norm(measured_p[:, None, :2] - obstacles.pos_m[None, :, :2], axis=2)
                          - obstacles.radius_m)

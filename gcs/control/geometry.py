@@ -42,3 +42,11 @@ def inscribed_polygon(way_xy: FloatArray, sides: int) -> tuple[FloatArray, float
 def close_pairs(points: FloatArray, radius: float) -> IntArray:
     """(P, 2) index pairs i < j with |points[i] - points[j]| <= radius (a k-d tree)."""
     return cKDTree(points).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+
+
+def nearest_distance(points: FloatArray) -> float:
+    """The smallest distance between two of the points (inf for fewer than two; a k-d tree, so a
+    200-vehicle fleet costs microseconds where the full distance matrix cost milliseconds a tick)."""
+    if points.shape[0] < 2:
+        return float("inf")
+    return float(cKDTree(points).query(points, k=2)[0][:, 1].min())
