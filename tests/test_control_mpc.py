@@ -328,3 +328,24 @@ def test_a_reference_function_is_asked_only_for_the_replanned_uavs_and_plans_as_
     assert np.array_equal(np.concatenate(asked), [0, 1])  # each active UAV once (its wave), the retired never
     assert np.array_equal(steps[0].u_mps2, steps[1].u_mps2)
     assert np.array_equal(steps[0].u_ahead_mps2, steps[1].u_ahead_mps2)
+
+
+def test_a_qp_the_backend_does_not_converge_on_is_rescued_by_the_other() -> None:
+    # OSQP stopped after 2 iterations converges on nothing; PIQP re-solves every such QP.
+    pos = np.array([[0.0, 0.0], [0.0, 5.0]])
+    vel = np.array([[1.0, 0.0], [0.5, -0.5]])
+    goal = np.array([[20.0, 0.0], [20.0, 6.0]])
+    plans, answers = [], []
+    for cfg in (MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=True,
+                          osqp_settings={"max_iter": 2}, qp_rescue_backend="piqp"),
+                MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=True,
+                          qp_backend="piqp")):
+        mpc = DcbfMpc(cfg, observer=lambda prob, warm, ans, uavs: answers.append(ans))
+        res = mpc.solve(pos, vel, goal, 0.4, obstacles=OBSTACLE)
+        assert res.success and not res.fallback.any()
+        plans.append(res.u_mps2)
+        if not plans[1:]:  # two OSQP iterations converge on nothing: every answer is PIQP's
+            assert answers and all(a.success and a.iterations > 2 for a in answers)
+    assert np.allclose(plans[0], plans[1], atol=1e-4)
+    with pytest.raises(ControlError):
+        MpcConfig(qp_rescue_backend="quadprog")

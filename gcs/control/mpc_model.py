@@ -44,6 +44,7 @@ class MpcConfig:
     retry_slack_m: float | None = 0.01  # plans needing more slack are re-tried from other guesses
     per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block
     qp_backend: str = "osqp"  # gcs.control.qp backend: osqp, daqp or piqp (see bench qp)
+    qp_rescue_backend: str | None = None  # re-solves a QP qp_backend did not converge on (its own settings)
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)  # on top of mpc_solver's, for osqp
     qp_settings: Mapping[str, Any] = field(default_factory=dict)  # likewise, for the other backends
 
@@ -64,6 +65,8 @@ class MpcConfig:
             raise ControlError("cruise_speed_mps must be > 0")
         if self.qp_backend not in BACKENDS:
             raise ControlError(f"qp_backend must be one of {', '.join(BACKENDS)}, got {self.qp_backend!r}")
+        if self.qp_rescue_backend is not None and self.qp_rescue_backend not in BACKENDS:
+            raise ControlError(f"qp_rescue_backend must be None or one of {', '.join(BACKENDS)}")
 
     @property
     def backend_settings(self) -> Mapping[str, Any]:

@@ -50,7 +50,7 @@ class DcbfMpc:
         self.config = config
         self._layouts: dict[int, QpLayout] = {}
         self._qp = MpcQpSolver(lambda lay: cost_matrix(config, lay), config.qp_backend, config.backend_settings,
-                               config.per_uav_solves, observer)
+                               config.per_uav_solves, observer, config.qp_rescue_backend)
         self.solve_count = 0  # calls of solve()
         self._obs_cache: tuple[Obstacles, tuple[float, float, float], PredictedObstacles] | None = None
         self.retries = 0  # UAV plans re-tried from other guesses because they needed slack

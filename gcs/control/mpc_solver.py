@@ -5,7 +5,7 @@ is the same, see mpc_layout)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -55,12 +55,17 @@ class MpcQpSolver:
     own few iterations instead of running as long as the hardest one of a block."""
 
     def __init__(self, cost: Callable[[QpLayout], sp.csc_matrix], backend: str, settings: Mapping[str, Any],
-                 per_uav: bool, observer: QpObserver | None = None) -> None:
+                 per_uav: bool, observer: QpObserver | None = None, rescue: str | None = None) -> None:
         self._cost = cost
         self._backend = backend
         self._settings = {**MPC_QP_SETTINGS.get(backend, {}), **dict(settings)}
         self._per_uav = per_uav
         self.observer = observer
+        # A QP the backend does not converge on is solved again by `rescue` (its MPC settings), from
+        # the same warm start; its answer replaces the first where it converges.
+        self._rescue = rescue
+        self._rescuers: dict[tuple[int, int], QpSolver] = {}
+        self.rescue_count = 0
         self._solvers: dict[tuple[int, int], QpSolver] = {}
         self._p_cache: dict[tuple[int, int], sp.csc_matrix] = {}
         self._a_blocks: dict[tuple[int, int], sp.csc_matrix] = {}
@@ -118,6 +123,15 @@ class MpcQpSolver:
         prob = QpProblem(self._p_cache[key], q.ravel(), a_now, lo.ravel(), hi.ravel())
         warm = (x0.ravel(), y0.ravel())
         res = solver.solve(prob, *warm)
+        if not res.success and self._rescue is not None:
+            rescuer = self._rescuers.get(key)
+            if rescuer is None:
+                rescuer = self._rescuers[key] = make_solver(self._rescue, MPC_QP_SETTINGS.get(self._rescue, {}))
+            again = rescuer.solve(prob, *warm)
+            self.rescue_count += 1
+            if again.success:
+                res, solver = replace(again, iterations=res.iterations + again.iterations,
+                                      solve_time_s=res.solve_time_s + again.solve_time_s), rescuer
         self.qp_count += 1
         if self.observer is not None:
             self.observer(QpProblem(prob.p, prob.q.copy(), prob.a.copy(), prob.l.copy(), prob.u.copy()),
