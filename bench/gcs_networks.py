@@ -105,8 +105,8 @@ async def _fly_networks(n: int, gcs_ports: list[int], seconds: float, rate_hz: f
                                  limits=Limits(along_track_min_mps=None, speed_max_mps=5.0), rate_hz=rate_hz,
                                  avoidance=avoidance)
             flights.append(FormationFlight(gcs, ids, plan, frame))
-        # Engaging asks each vehicle for its position rate one after the other: on a loaded machine
-        # that alone can take minutes, so the flight phase has its own deadline and is reported.
+        # Engaging a few hundred vehicles (position rates, OFFBOARD) can take a minute on a loaded
+        # machine, so the flight phase has its own deadline and is reported.
         flight_budget_s = seconds + 60.0 + 1.0 * n
         try:
             stats = await asyncio.wait_for(asyncio.gather(*(f.run(seconds) for f in flights)), flight_budget_s)
