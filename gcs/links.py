@@ -45,7 +45,12 @@ log = logging.getLogger("gcs.links")
 GCS_SYSID = 255
 GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER
 MAX_SENDER_PARSERS = 256
-READ_BATCH = 512
+# Datagrams read per wake-up of the event loop. One, as asyncio's datagram transport does: a
+# coroutine woken by a frame (an expect()) then runs before the next datagram is read, so a reply
+# that follows at once still finds its new waiter. Reading 512 at once can hand such a reply to
+# nobody; a fresh-clone run with 512 failed one mission upload with a MAV_MISSION_ERROR not
+# explained otherwise, and every earlier passing run read one at a time.
+READ_BATCH = 1
 
 _URL = re.compile(r"^(?P<scheme>udpin|udpout|udp|serial)://(?P<rest>.*)$")
 
@@ -222,8 +227,7 @@ class MavlinkLink:
 
     # -- traffic -------------------------------------------------------------------------------
     def _drain_socket(self) -> None:
-        """Read what the socket holds, up to READ_BATCH datagrams per wake-up: one event-loop turn
-        per datagram costs as much again as parsing it when a few hundred vehicles stream."""
+        """Read up to READ_BATCH datagrams the socket holds."""
         sock = self._sock
         for _ in range(READ_BATCH):
             if sock is None:
