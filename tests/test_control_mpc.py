@@ -290,7 +290,7 @@ def test_replan_starts_from_the_plan_state_only_when_continuous(continuous: bool
     assert np.allclose(out.results[0].pos_m[0, 0], far[0], atol=1e-9)
 
 
-@pytest.mark.parametrize("backend", ["daqp", "piqp"])
+@pytest.mark.parametrize("backend", ["daqp", "piqp", "ipm"])
 def test_every_qp_backend_plans_the_same_as_tight_osqp(backend: str) -> None:
     pos = np.array([[0.0, 0.0], [0.0, 5.0], [3.0, -6.0]])
     vel = np.array([[1.0, 0.0], [0.5, -0.5], [0.0, 1.0]])

@@ -15,6 +15,10 @@ from .geometry import clip_norm
 from .qp import BACKENDS
 from .safety import BoolArray
 
+# The MPC's QP backends: gcs.control.qp's general solvers, and "ipm", written for this QP's
+# structure (gcs.control.mpc_ipm; it solves a whole batch in one compiled call).
+MPC_BACKENDS = (*BACKENDS, "ipm")
+
 
 @dataclass(frozen=True)
 class MpcConfig:
@@ -43,7 +47,7 @@ class MpcConfig:
     sqp_tol_m: float = 0.3
     retry_slack_m: float | None = 0.01  # plans needing more slack are re-tried from other guesses
     per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block
-    qp_backend: str = "osqp"  # gcs.control.qp backend: osqp, daqp or piqp (see bench qp)
+    qp_backend: str = "osqp"  # one of MPC_BACKENDS: osqp, daqp, piqp or ipm (see bench qp)
     qp_rescue_backend: str | None = None  # re-solves a QP qp_backend did not converge on (its own settings)
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)  # on top of mpc_solver's, for osqp
     qp_settings: Mapping[str, Any] = field(default_factory=dict)  # likewise, for the other backends
@@ -63,8 +67,8 @@ class MpcConfig:
             raise ControlError("need sqp_iterations >= 1, slots >= 1 and polygon_sides >= 4")
         if self.cruise_speed_mps is not None and not self.cruise_speed_mps > 0:
             raise ControlError("cruise_speed_mps must be > 0")
-        if self.qp_backend not in BACKENDS:
-            raise ControlError(f"qp_backend must be one of {', '.join(BACKENDS)}, got {self.qp_backend!r}")
+        if self.qp_backend not in MPC_BACKENDS:
+            raise ControlError(f"qp_backend must be one of {', '.join(MPC_BACKENDS)}, got {self.qp_backend!r}")
         if self.qp_rescue_backend is not None and self.qp_rescue_backend not in BACKENDS:
             raise ControlError(f"qp_rescue_backend must be None or one of {', '.join(BACKENDS)}")
 

@@ -12,6 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .barrier import FloatArray
+from .mpc_ipm import CondensedIpm, row_values
 from .mpc_layout import QpLayout, bucket
 from .qp import QpProblem, QpResult, QpSolver, make_solver
 from .safety import BoolArray
@@ -30,6 +31,7 @@ MPC_QP_SETTINGS: dict[str, dict[str, Any]] = {
     },
     "daqp": {},
     "piqp": {"eps_abs": 1e-5, "eps_rel": 1e-6},
+    "ipm": {},
 }
 # An unconverged iterate is still used when its own rows hold to this (m, m/s; per UAV block).
 _LOOSE_VIOLATION = 0.05
@@ -68,12 +70,15 @@ class MpcQpSolver:
         self.rescue_count = 0
         self._solvers: dict[tuple[int, int], QpSolver] = {}
         self._p_cache: dict[tuple[int, int], sp.csc_matrix] = {}
+        self._ipms: dict[int, CondensedIpm] = {}
         self._a_blocks: dict[tuple[int, int], sp.csc_matrix] = {}
         self.qp_count = 0  # QP solves
         self.setup_count = 0  # solvers made (one per batch bucket and dimension)
 
     def solve(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
               x0: FloatArray, y0: FloatArray) -> BatchAnswer:
+        if self._backend == "ipm":
+            return self._solve_ipm(lay, q, lo, hi, a_vals, x0)
         if self._per_uav:
             return self._solve_each(lay, q, lo, hi, a_vals, x0, y0)
         n = q.shape[0]
@@ -87,6 +92,27 @@ class MpcQpSolver:
         x, y = res.x.reshape(nb, lay.nv), res.y.reshape(nb, lay.m)
         ok = _usable(solver, np.full(n, res.status), np.full(n, res.success), x[:n], prob.a, nb, lay, lo[:n], hi[:n])
         return BatchAnswer(ok, x[:n], np.nan_to_num(y[:n]), res.iterations, res.solve_time_s, res.status)
+
+    def _solve_ipm(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
+                   x0: FloatArray) -> BatchAnswer:
+        """The whole batch in one compiled call; an answer at the iteration cap is used where its
+        rows nearly hold, as OSQP's are (a batch holds no padding, so no bucket)."""
+        ipm = self._ipms.get(id(lay))
+        if ipm is None:
+            ipm = self._ipms[id(lay)] = CondensedIpm(lay, self._cost(lay), self._settings)
+            self.setup_count += 1
+        ans = ipm.solve(q, lo, hi, a_vals, x0)
+        status = np.array(ans.status)
+        ok = np.all(np.isfinite(ans.x), axis=1) & np.isin(status, ("solved", "maximum iterations reached"))
+        late = ok & (status != "solved")
+        if late.any():
+            z = row_values(lay, a_vals[late], ans.x[late])
+            viol = np.maximum(lo[late] - z, 0.0) + np.maximum(z - hi[late], 0.0)
+            ok[np.flatnonzero(late)[viol.max(axis=1) >= _LOOSE_VIOLATION]] = False
+        self.qp_count += q.shape[0]
+        words = set(ans.status)
+        summary = "solved" if words == {"solved"} else ", ".join(sorted(words))
+        return BatchAnswer(ok, ans.x, ans.y, int(ans.iterations.sum()), ans.solve_time_s, summary)
 
     def _solve_each(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
                     x0: FloatArray, y0: FloatArray) -> BatchAnswer:
