@@ -20,10 +20,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $(STAMP)
 
-# numba compiles the emulator's flight kernel once (10-20 s on this machine) and caches it beside its
-# source; doing it here keeps that out of the first emulator start (and a test's heartbeat wait).
-$(KERNEL_STAMP): $(STAMP) autopilot_sim/batch_kernel.py
+# numba compiles the emulator's flight kernel and the MPC's QP solver once (10-40 s on this machine)
+# and caches them beside their sources; doing it here keeps that out of the first emulator start (and
+# a test's heartbeat wait) and out of the first plan.
+$(KERNEL_STAMP): $(STAMP) autopilot_sim/batch_kernel.py gcs/control/mpc_ipm_kernel.py
 	$(PY) -c "from autopilot_sim.compiled_plant import warm_up; print(f'flight kernel ready ({warm_up():.1f} s)')"
+	$(PY) -c "from gcs.control.mpc_ipm import warm_up; print(f'MPC QP solver ready ({warm_up():.1f} s)')"
 	@touch $(KERNEL_STAMP)
 
 run: $(KERNEL_STAMP)

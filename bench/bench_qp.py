@@ -35,7 +35,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from gcs.control.qp import BACKENDS, QpProblem, QpResult, make_solver
+from gcs.control.mpc_model import MPC_BACKENDS
+from gcs.control.qp import QpProblem, QpResult, QpSolver, make_solver
 
 CORPUS = Path(__file__).parent / "data" / "mpc_qp_corpus.npz"
 REFERENCE = ("piqp", {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 500})
@@ -191,9 +192,21 @@ def reference(problems: list[tuple[QpProblem, Any]]) -> tuple[np.ndarray, float]
     return f_ref, worst
 
 
+def backend_solver(backend: str, condensed: bool) -> QpSolver:
+    """The backend with the campaign MPC's settings; "ipm" on the campaign's QP layout (it is
+    written for that structure, so it does not take the condensed QPs)."""
+    if backend != "ipm":
+        return make_solver(backend, mpc_settings(backend))
+    if condensed:
+        raise SystemExit("bench qp: the ipm backend solves the MPC's own QPs, not --condensed ones")
+    from gcs.control.mpc_ipm import LayoutQpSolver
+
+    return LayoutQpSolver(_campaign_layout()[1], mpc_settings(backend))
+
+
 def replay(backend: str, problems: list[tuple[QpProblem, tuple[np.ndarray, np.ndarray]]],
-           f_ref: np.ndarray) -> dict[str, Any]:
-    solver = make_solver(backend, mpc_settings(backend))
+           f_ref: np.ndarray, condensed: bool = False) -> dict[str, Any]:
+    solver = backend_solver(backend, condensed)
     wall, its, viol, gap, ok = [], [], [], [], []
     for k, (prob, (x0, y0)) in enumerate(problems):
         t0 = time.perf_counter()
@@ -218,7 +231,8 @@ def replay(backend: str, problems: list[tuple[QpProblem, tuple[np.ndarray, np.nd
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--corpus", default=str(CORPUS), help="the .npz corpus to replay")
-    p.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated subset of {','.join(BACKENDS)}")
+    p.add_argument("--backends", default=None,
+                   help=f"comma-separated subset of {','.join(MPC_BACKENDS)} (default: all; no ipm with --condensed)")
     p.add_argument("--limit", type=int, default=None, help="replay only the first N QPs")
     p.add_argument("--record", help="instead: fly bench avoidance scenes and write a corpus to this path")
     p.add_argument("--scenes", type=int, default=1, help="with --record")
@@ -234,9 +248,10 @@ def run(args: argparse.Namespace) -> int:
     if args.record:
         print(json.dumps(record(Path(args.record), args.scenes, args.rounds, args.seed, args.max_qps)))
         return 0
-    backends = [b.strip() for b in str(args.backends).split(",") if b.strip()]
-    if not backends or any(b not in BACKENDS for b in backends):
-        print(f"bench qp: unknown backend in {backends}; choose from {','.join(BACKENDS)}")
+    default = [b for b in MPC_BACKENDS if not (args.condensed and b == "ipm")]
+    backends = default if args.backends is None else [b.strip() for b in str(args.backends).split(",") if b.strip()]
+    if not backends or any(b not in MPC_BACKENDS for b in backends):
+        print(f"bench qp: unknown backend in {backends}; choose from {','.join(MPC_BACKENDS)}")
         return 2
     corpus = Corpus.load(Path(args.corpus))
     problems = corpus.problems(args.limit)
@@ -246,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {"corpus": Path(args.corpus).name, "qps": len(problems), "condensed": bool(args.condensed),
                               "n": problems[0][0].n, "m": problems[0][0].m, "reference": REFERENCE[0],
                               "reference_disagreement_max": float(f"{disagreement:.3g}"),
-                              "backends": {b: replay(b, problems, f_ref) for b in backends}}
+                              "backends": {b: replay(b, problems, f_ref, args.condensed) for b in backends}}
     if not args.json:
         for name, r in report["backends"].items():
             print(f"{name:5s} p50 {r['time_us_p50']:8.1f} us  p99 {r['time_us_p99']:8.1f} us  "

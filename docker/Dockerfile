@@ -12,7 +12,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     # pymavlink reads this at import: without it MAVLink 2 fields are lost.
     MAVLINK20=1 \
-    # numba's cache of the emulator's flight kernel: compiled once here, at build time, and found
+    # numba's cache of the emulator's flight kernel and the MPC's QP solver: compiled once here, at build time, and found
     # by the unprivileged user at run time (beside the installed source it would be root's only).
     NUMBA_CACHE_DIR=/opt/numba-cache \
     UAVCLUSTER_DB=sqlite:////data/uavcluster.db
@@ -27,7 +27,8 @@ COPY mission ./mission
 COPY api ./api
 COPY bench ./bench
 RUN pip install '.[postgres]' && cd / && rm -rf /src \
-    && python -c "from autopilot_sim.compiled_plant import warm_up; print(f'flight kernel ready ({warm_up():.1f} s)')"
+    && python -c "from autopilot_sim.compiled_plant import warm_up; print(f'flight kernel ready ({warm_up():.1f} s)')" \
+    && python -c "from gcs.control.mpc_ipm import warm_up; print(f'MPC QP solver ready ({warm_up():.1f} s)')"
 
 # Not root: the service only needs its database directory (and the kernel cache, should numba
 # have to recompile for another CPU).

@@ -1,5 +1,6 @@
-"""The QP layer (gcs.control.qp): its backends agree on QPs the campaign's MPC recorded, and
-`bench qp` replays a slice of that corpus into one JSON object."""
+"""The QP layer (gcs.control.qp) and the MPC's own interior-point backend (gcs.control.mpc_ipm):
+they agree on QPs the campaign's MPC recorded, and `bench qp` replays a slice of that corpus
+into one JSON object."""
 
 from __future__ import annotations
 
@@ -12,6 +13,9 @@ import scipy.sparse as sp
 
 from bench import bench_qp
 from gcs.control.errors import ControlError
+from gcs.control.mpc_ipm import LayoutQpSolver
+from gcs.control.mpc_layout import QpLayout
+from gcs.control.mpc_model import MPC_BACKENDS
 from gcs.control.qp import BACKENDS, QpProblem, make_solver
 
 SLICE = 12  # recorded QPs the agreement test solves (the corpus holds ~250)
@@ -30,13 +34,17 @@ def reference(recorded: list) -> list:
     return out
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", MPC_BACKENDS)
 def test_backends_agree_on_the_recorded_mpc_qps(backend: str, recorded: list, reference: list) -> None:
     # Tight settings: each backend is asked for the optimum, and must deliver it from the MPC's
     # warm start and on one persistent solver (values updated, pattern kept), as the MPC uses it.
     tight = {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 100000},
-             "daqp": {}, "piqp": {"eps_abs": 1e-9, "eps_rel": 1e-9}}[backend]
-    solver = make_solver(backend, tight)
+             "daqp": {}, "piqp": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+             "ipm": {"eps_primal": 1e-9, "eps_dual": 1e-10, "eps_gap": 1e-10}}[backend]
+    if backend == "ipm":  # written for the MPC's layout: the campaign's (horizon 15, 2-D, 8 slots, octagons)
+        solver = LayoutQpSolver(QpLayout(15, 2, 8, 8), tight)
+    else:
+        solver = make_solver(backend, tight)
     for (prob, (x0, y0)), ref in zip(recorded, reference, strict=True):
         res = solver.solve(prob, x0, y0)
         assert res.success, (backend, res.status)
@@ -69,7 +77,7 @@ def test_bench_qp_replays_a_slice_into_one_json_object(capsys: pytest.CaptureFix
     bench_qp.add_arguments(parser)
     assert bench_qp.run(parser.parse_args(["--limit", "6", "--json"])) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert report["qps"] == 6 and set(report["backends"]) == set(BACKENDS)
+    assert report["qps"] == 6 and set(report["backends"]) == set(MPC_BACKENDS)
     assert report["reference_disagreement_max"] < 1e-6
     for name, r in report["backends"].items():
         for key in ("time_us_p50", "time_us_p99", "iterations_p50", "max_violation", "objective_gap_max",
@@ -78,6 +86,8 @@ def test_bench_qp_replays_a_slice_into_one_json_object(capsys: pytest.CaptureFix
         assert 0 < r["time_us_p50"] <= r["time_us_p99"] and 0.0 <= r["success_rate"] <= 1.0
     assert report["backends"]["piqp"]["objective_gap_max"] < 1e-6  # the exact methods hit the optimum
     assert report["backends"]["daqp"]["objective_gap_max"] < 1e-6
+    assert report["backends"]["ipm"]["objective_gap_max"] < 1e-6
+    assert report["backends"]["ipm"]["max_violation"] < 1e-6
 
 
 def test_the_condensed_qps_have_the_recorded_qps_optimum(recorded: list, reference: list) -> None:

@@ -101,7 +101,12 @@ class CondensedIpm:
             blk[ri, :len(starts)] = starts
             for c in rc[rc >= nx]:
                 aux_rows.setdefault(int(c) - nx, []).append(ri)
-        shared = {a_: rs for a_, rs in aux_rows.items() if len(rs) > 1}
+        # Shared: in several rows, or beside another auxiliary that has its row to itself (with one
+        # D-CBF slot per step, s_k and omega_k are both in one row alone; s_k is taken as shared).
+        shared = {a_ for a_, rs in aux_rows.items() if len(rs) > 1}
+        for ri in range(nr):
+            alone = sorted(a_ for a_, rs in aux_rows.items() if ri in rs and a_ not in shared)
+            shared.update(alone[:-1])
         s_idx, z_idx = np.full(nr, -1, dtype=np.int64), np.full(nr, -1, dtype=np.int64)
         s_blk = np.full(na, -1, dtype=np.int64)
         for a_, rs in aux_rows.items():
@@ -134,7 +139,9 @@ class CondensedIpm:
         # Which X type blocks (positions, velocities, inputs) the rows couple.
         kinds = {(int(b1) // nu, int(b2) // nu) for row in blk for b1 in row if b1 >= 0 for b2 in row if b2 >= 0}
         kinds |= {(int(s) // nu, int(s) // nu) for s in s_blk if s >= 0}
-        self.pairs = np.array([[i * nu, (i + 1) * nu, j * nu, (j + 1) * nu] for i, j in sorted(kinds)], dtype=np.int64)
+        # (start, stop of the first, start, stop of the second, both the inputs (T = I there)).
+        self.pairs = np.array([[i * nu, (i + 1) * nu, j * nu, (j + 1) * nu, int(i == j == 2)]
+                               for i, j in sorted(kinds)], dtype=np.int64)
         # The cost: X and the auxiliaries apart, the auxiliaries' part diagonal.
         full = sp.csc_matrix(p)
         if (sp.triu(full, 1) != sp.tril(full, -1).T).nnz != 0:
@@ -265,3 +272,15 @@ class LayoutQpSolver:
                               None if x0 is None else np.asarray(x0)[None])
         return QpResult(success=ans.status[0] == STATUS_WORDS[0], status=ans.status[0],
                         iterations=int(ans.iterations[0]), solve_time_s=ans.solve_time_s, x=ans.x[0], y=ans.y[0])
+
+
+def warm_up() -> float:
+    """Load (or compile and cache) the compiled solver by planning one UAV once; returns the
+    seconds that took. `make` calls it after installing, so no test or planner process compiles."""
+    from .mpc import DcbfMpc
+    from .mpc_model import MpcConfig
+
+    started = time.perf_counter()
+    cfg = MpcConfig(horizon=3, slots=2, polygon_sides=4, qp_backend="ipm")
+    DcbfMpc(cfg).solve(np.zeros((1, 2)), np.ones((1, 2)), np.array([[10.0, 0.0]]), 0.4)
+    return time.perf_counter() - started

@@ -46,28 +46,24 @@ def _row_values(xv, z, blk, coef, s_idx, s_coef, z_idx, z_coef, d, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _scatter_rows(w, blk, coef, d, out):
-    """out (X space) += sum_r w_r a_r."""
-    for r in range(blk.shape[0]):
-        wr = w[r]
-        if wr != 0.0:
-            for b in range(2):
-                c0 = blk[r, b]
-                if c0 >= 0:
-                    for k in range(d):
-                        out[c0 + k] += wr * coef[r, b, k]
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _max_step(t, dt, on):
-    """Largest alpha <= 1 keeping t + alpha dt >= 0 where on."""
-    alpha = 1.0
-    for i in range(t.shape[0]):
-        if on[i] and dt[i] < 0.0:
-            a = -t[i] / dt[i]
-            if a < alpha:
-                alpha = a
-    return alpha
+def _cholesky(m, lower):
+    """lower lower^T = m (the lower triangle of m is read); False if m is not numerically
+    positive definite (a QP without an answer drives its weights there)."""
+    n = m.shape[0]
+    for j in range(n):
+        acc = m[j, j]
+        for k in range(j):
+            acc -= lower[j, k] * lower[j, k]
+        if not acc > 0.0 or not np.isfinite(acc):
+            return False
+        ljj = np.sqrt(acc)
+        lower[j, j] = ljj
+        for i in range(j + 1, n):
+            acc = m[i, j]
+            for k in range(j):
+                acc -= lower[i, k] * lower[j, k]
+            lower[i, j] = acc / ljj
+    return True
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -86,10 +82,21 @@ def _cholesky_solve(lower, b, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _side_step(t, dt, lam, dlam, alpha):
+    """alpha shrunk so that t + alpha dt >= 0 and lam + alpha dlam >= 0."""
+    if dt < 0.0 and -t / dt < alpha:
+        alpha = -t / dt
+    if dlam < 0.0 and -lam / dlam < alpha:
+        alpha = -lam / dlam
+    return alpha
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, rlo, rhi, s_blk, pa, qa, alo, ahi,
                u, z, pairs, d, max_iter, eps_primal, eps_dual, eps_gap, lam_row, lam_aux):
     """One QP; u and z hold the start and receive the answer, lam_row / lam_aux the duals
-    (upper minus lower). Returns (status, iterations)."""
+    (upper minus lower). Returns (status, iterations). Each pass over the rows does all of an
+    iteration's work that needs only that row, so a row is visited about seven times an iteration."""
     nu, nx = u.shape[0], t_mat.shape[0]
     nr, na = blk.shape[0], z.shape[0]
     hi_on, lo_on = rhi < _BIG, rlo > -_BIG
@@ -99,11 +106,13 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         count += int(hi_on[r]) + int(lo_on[r])
     for a in range(na):
         count += int(ahi_on[a]) + int(alo_on[a])
-    # Which rows a private auxiliary sits in (-1: none).
-    z_row = np.full(na, -1)
+    # Auxiliaries in no row (solved by their own bounds and cost within the same steps) and shared ones.
+    in_row = np.zeros(na, dtype=np.bool_)
     for r in range(nr):
         if z_idx[r] >= 0:
-            z_row[z_idx[r]] = r
+            in_row[z_idx[r]] = True
+    free = np.flatnonzero(~in_row & (s_blk < 0))
+    shared = np.flatnonzero(s_blk >= 0)
     xv = t_mat @ u + x_off
     g = np.empty(nr)
     _row_values(xv, z, blk, coef, s_idx, s_coef, z_idx, z_coef, d, g)
@@ -127,14 +136,15 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
             ta_lo[a] = max(z[a] - alo[a], 1.0)
             la_lo[a] = 1.0
     r_hi, r_lo, ra_hi, ra_lo = np.zeros(nr), np.zeros(nr), np.zeros(na), np.zeros(na)
-    r_du, r_dz = np.zeros(nu), np.zeros(na)
-    w_hi, w_lo, wa_hi, wa_lo = np.zeros(nr), np.zeros(nr), np.zeros(na), np.zeros(na)
-    w_row = np.zeros(nr)  # row weight once its private auxiliary is eliminated
+    r_dz = np.zeros(na)
+    w_hi, w_lo, w_sum, w_row = np.zeros(nr), np.zeros(nr), np.zeros(nr), np.zeros(nr)
+    wa_hi, wa_lo = np.zeros(na), np.zeros(na)
     h_aux = np.zeros(na)
     w_shared = np.zeros((na, d))  # a shared auxiliary's coupling to its block
     h_x = np.zeros((nx, nx))
     m_mat = np.zeros((nu, nu))
-    rc_hi, rc_lo, rca_hi, rca_lo = np.zeros(nr), np.zeros(nr), np.zeros(na), np.zeros(na)
+    lower = np.zeros((nu, nu))
+    rc_hi, rc_lo = np.zeros(nr), np.zeros(nr)
     du, dz, dg = np.zeros(nu), np.zeros(na), np.zeros(nr)
     dl_hi, dl_lo, dt_hi, dt_lo = np.zeros(nr), np.zeros(nr), np.zeros(nr), np.zeros(nr)
     dla_hi, dla_lo, dta_hi, dta_lo = np.zeros(na), np.zeros(na), np.zeros(na), np.zeros(na)
@@ -146,84 +156,75 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         scale_dual = max(scale_dual, abs(c_u[k]))
     for a in range(na):
         scale_dual = max(scale_dual, abs(qa[a]))
-    while it < max_iter:
-        # Residuals.
-        rp = 0.0
+    while True:
+        # Rows, then auxiliaries: residuals, complementarity, weights.
+        rp, gap = 0.0, 0.0
         for r in range(nr):
+            lam, wsum = 0.0, 0.0
             if hi_on[r]:
                 r_hi[r] = g[r] + t_hi[r] - rhi[r]
                 rp = max(rp, abs(r_hi[r]))
+                gap += t_hi[r] * l_hi[r]
+                w_hi[r] = l_hi[r] / t_hi[r]
+                lam += l_hi[r]
+                wsum += w_hi[r]
             if lo_on[r]:
                 r_lo[r] = -g[r] + t_lo[r] + rlo[r]
                 rp = max(rp, abs(r_lo[r]))
+                gap += t_lo[r] * l_lo[r]
+                w_lo[r] = l_lo[r] / t_lo[r]
+                lam -= l_lo[r]
+                wsum += w_lo[r]
+            lam_row[r], w_sum[r] = lam, wsum
         for a in range(na):
+            h = pa[a]
+            r_dz[a] = pa[a] * z[a] + qa[a]
             if ahi_on[a]:
                 ra_hi[a] = z[a] + ta_hi[a] - ahi[a]
                 rp = max(rp, abs(ra_hi[a]))
+                gap += ta_hi[a] * la_hi[a]
+                wa_hi[a] = la_hi[a] / ta_hi[a]
+                h += wa_hi[a]
+                r_dz[a] += la_hi[a]
             if alo_on[a]:
                 ra_lo[a] = -z[a] + ta_lo[a] + alo[a]
                 rp = max(rp, abs(ra_lo[a]))
-        for r in range(nr):
-            lam_row[r] = l_hi[r] - l_lo[r]
-        gx[:] = 0.0
-        _scatter_rows(lam_row, blk, coef, d, gx)
-        r_du[:] = qc @ u + c_u + t_mat.T @ gx
-        for a in range(na):
-            r_dz[a] = pa[a] * z[a] + qa[a] + la_hi[a] - la_lo[a]
-        for r in range(nr):
-            if s_idx[r] >= 0:
-                r_dz[s_idx[r]] += s_coef[r] * lam_row[r]
-            if z_idx[r] >= 0:
-                r_dz[z_idx[r]] += z_coef[r] * lam_row[r]
-        rd = 0.0
-        for k in range(nu):
-            rd = max(rd, abs(r_du[k]))
-        for a in range(na):
-            rd = max(rd, abs(r_dz[a]))
-        gap = 0.0
-        for r in range(nr):
-            gap += t_hi[r] * l_hi[r] + t_lo[r] * l_lo[r]
-        for a in range(na):
-            gap += ta_hi[a] * la_hi[a] + ta_lo[a] * la_lo[a]
+                gap += ta_lo[a] * la_lo[a]
+                wa_lo[a] = la_lo[a] / ta_lo[a]
+                h += wa_lo[a]
+                r_dz[a] -= la_lo[a]
+            h_aux[a] = h
         mu = gap / max(count, 1)
-        if rp <= eps_primal and rd <= eps_dual * scale_dual and mu <= eps_gap:
-            status = SOLVED
-            break
-        it += 1
-        # The Newton matrix, auxiliaries eliminated.
-        for r in range(nr):
-            w_hi[r] = l_hi[r] / t_hi[r] if hi_on[r] else 0.0
-            w_lo[r] = l_lo[r] / t_lo[r] if lo_on[r] else 0.0
-        for a in range(na):
-            wa_hi[a] = la_hi[a] / ta_hi[a] if ahi_on[a] else 0.0
-            wa_lo[a] = la_lo[a] / ta_lo[a] if alo_on[a] else 0.0
-            h_aux[a] = pa[a] + wa_hi[a] + wa_lo[a]
-        for r in range(nr):
-            wr = w_hi[r] + w_lo[r]
-            zi = z_idx[r]
-            if zi >= 0:
-                e = z_coef[r]
-                h_aux[zi] += wr * e * e
-                w_row[r] = wr * (h_aux[zi] - wr * e * e) / h_aux[zi]
-            else:
-                w_row[r] = wr
+        # Rows: the dual residual's terms, and the Newton matrix's with the auxiliaries eliminated
+        # (a private one scales its row's weight; a shared one is taken out of its block below).
+        gx[:] = 0.0
+        h_x[:] = 0.0
         w_shared[:] = 0.0
         for r in range(nr):
-            si = s_idx[r]
+            lam = lam_row[r]
+            si, zi = s_idx[r], z_idx[r]
+            wr = w_sum[r]
+            if zi >= 0:
+                e = z_coef[r]
+                r_dz[zi] += e * lam
+                h0 = h_aux[zi]
+                h_aux[zi] = h0 + wr * e * e
+                wr = wr * h0 / h_aux[zi]
+            w_row[r] = wr
             if si >= 0:
                 cs = s_coef[r]
-                h_aux[si] += w_row[r] * cs * cs
+                r_dz[si] += cs * lam
+                h_aux[si] += wr * cs * cs
                 c0 = blk[r, 0]
                 for k in range(d):
-                    w_shared[si, k] += w_row[r] * cs * coef[r, 0, k]
-        h_x[:] = 0.0
-        for r in range(nr):
-            wr = w_row[r]
-            if wr == 0.0:
-                continue
+                    w_shared[si, k] += wr * cs * coef[r, 0, k]
             for b1 in range(2):
                 c1 = blk[r, b1]
                 if c1 < 0:
+                    continue
+                for k in range(d):
+                    gx[c1 + k] += lam * coef[r, b1, k]
+                if wr == 0.0:
                     continue
                 for b2 in range(2):
                     c2 = blk[r, b2]
@@ -233,90 +234,106 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                         wi = wr * coef[r, b1, i]
                         for j in range(d):
                             h_x[c1 + i, c2 + j] += wi * coef[r, b2, j]
+        r_du = qc @ u + c_u + t_mat.T @ gx
+        rd = 0.0
+        for k in range(nu):
+            rd = max(rd, abs(r_du[k]))
         for a in range(na):
+            rd = max(rd, abs(r_dz[a]))
+        if rp <= eps_primal and rd <= eps_dual * scale_dual and mu <= eps_gap:
+            status = SOLVED
+            break
+        if it >= max_iter:
+            break
+        it += 1
+        for a in shared:
             c0 = s_blk[a]
-            if c0 >= 0:
-                for i in range(d):
-                    for j in range(d):
-                        h_x[c0 + i, c0 + j] -= w_shared[a, i] * w_shared[a, j] / h_aux[a]
+            for i in range(d):
+                for j in range(d):
+                    h_x[c0 + i, c0 + j] -= w_shared[a, i] * w_shared[a, j] / h_aux[a]
         m_mat[:, :] = qc
-        for pa_ in range(pairs.shape[0]):  # T_a^T H_ab T_b over the X blocks that rows couple
-            i0, i1, j0, j1 = pairs[pa_, 0], pairs[pa_, 1], pairs[pa_, 2], pairs[pa_, 3]
-            block = np.ascontiguousarray(h_x[i0:i1, j0:j1])
-            m_mat += t_mat[i0:i1].T @ (block @ t_mat[j0:j1])
+        for pi in range(pairs.shape[0]):  # T_a^T H_ab T_b over the X blocks that rows couple
+            i0, i1, j0, j1, identity = pairs[pi, 0], pairs[pi, 1], pairs[pi, 2], pairs[pi, 3], pairs[pi, 4]
+            if identity:  # both blocks are the inputs themselves
+                m_mat += h_x[i0:i1, j0:j1]
+            else:
+                block = np.ascontiguousarray(h_x[i0:i1, j0:j1])
+                m_mat += t_mat[i0:i1].T @ (block @ t_mat[j0:j1])
         for k in range(nu):
             m_mat[k, k] += 1e-9
-        lower = np.linalg.cholesky(m_mat)
+        if not _cholesky(m_mat, lower):
+            status = FAILED
+            break
         # Predictor (sigma 0), then the corrector on the same factorisation.
-        alpha = 0.0
+        alpha = 1.0
+        target = 0.0
+        s0, s1, s2 = 0.0, 0.0, 0.0  # gap after a step alpha: s0 + alpha s1 + alpha^2 s2
         for phase in range(2):
-            if phase == 0:
-                for r in range(nr):
-                    rc_hi[r] = t_hi[r] * l_hi[r]
-                    rc_lo[r] = t_lo[r] * l_lo[r]
-                for a in range(na):
-                    rca_hi[a] = ta_hi[a] * la_hi[a]
-                    rca_lo[a] = ta_lo[a] * la_lo[a]
-            else:
-                gap_aff = 0.0
-                for r in range(nr):
-                    if hi_on[r]:
-                        gap_aff += (t_hi[r] + alpha * dt_hi[r]) * (l_hi[r] + alpha * dl_hi[r])
-                    if lo_on[r]:
-                        gap_aff += (t_lo[r] + alpha * dt_lo[r]) * (l_lo[r] + alpha * dl_lo[r])
-                for a in range(na):
-                    if ahi_on[a]:
-                        gap_aff += (ta_hi[a] + alpha * dta_hi[a]) * (la_hi[a] + alpha * dla_hi[a])
-                    if alo_on[a]:
-                        gap_aff += (ta_lo[a] + alpha * dta_lo[a]) * (la_lo[a] + alpha * dla_lo[a])
-                sigma = (gap_aff / max(gap, 1e-300)) ** 3
-                target = sigma * mu
-                for r in range(nr):
-                    rc_hi[r] = t_hi[r] * l_hi[r] + dt_hi[r] * dl_hi[r] - target if hi_on[r] else 0.0
-                    rc_lo[r] = t_lo[r] * l_lo[r] + dt_lo[r] * dl_lo[r] - target if lo_on[r] else 0.0
-                for a in range(na):
-                    rca_hi[a] = ta_hi[a] * la_hi[a] + dta_hi[a] * dla_hi[a] - target if ahi_on[a] else 0.0
-                    rca_lo[a] = ta_lo[a] * la_lo[a] + dta_lo[a] * dla_lo[a] - target if alo_on[a] else 0.0
-            # Right-hand side: -r_d - G^T (W r - rc / t), per row then eliminated.
-            for r in range(nr):
-                th = w_hi[r] * r_hi[r] - rc_hi[r] / t_hi[r] if hi_on[r] else 0.0
-                tl = w_lo[r] * r_lo[r] - rc_lo[r] / t_lo[r] if lo_on[r] else 0.0
-                rho[r] = th - tl
+            if phase == 1:
+                gap_aff = s0 + alpha * s1 + alpha * alpha * s2
+                target = (gap_aff / max(gap, 1e-300)) ** 3 * mu
+            # Auxiliaries: their right-hand sides -r_d - (W r - rc / t) over their bounds.
             for a in range(na):
-                th = wa_hi[a] * ra_hi[a] - rca_hi[a] / ta_hi[a] if ahi_on[a] else 0.0
-                tl = wa_lo[a] * ra_lo[a] - rca_lo[a] / ta_lo[a] if alo_on[a] else 0.0
-                b_z[a] = -r_dz[a] - (th - tl)
-            for r in range(nr):
-                if s_idx[r] >= 0:
-                    b_z[s_idx[r]] -= s_coef[r] * rho[r]
-                if z_idx[r] >= 0:
-                    b_z[z_idx[r]] -= z_coef[r] * rho[r]
-            # Eliminate the private auxiliaries (their rows' other entries take the rest).
-            for r in range(nr):
-                zi = z_idx[r]
-                if zi >= 0:
-                    f = (w_hi[r] + w_lo[r]) * z_coef[r] / h_aux[zi] * b_z[zi]
-                    rho[r] += f
-                    if s_idx[r] >= 0:
-                        b_z[s_idx[r]] -= f * s_coef[r]
+                bz = -r_dz[a]
+                if ahi_on[a]:
+                    rc = ta_hi[a] * la_hi[a]
+                    if phase == 1:
+                        rc += dta_hi[a] * dla_hi[a] - target
+                    bz -= wa_hi[a] * ra_hi[a] - rc / ta_hi[a]
+                    dta_hi[a] = rc  # kept for the step below
+                if alo_on[a]:
+                    rc = ta_lo[a] * la_lo[a]
+                    if phase == 1:
+                        rc += dta_lo[a] * dla_lo[a] - target
+                    bz += wa_lo[a] * ra_lo[a] - rc / ta_lo[a]
+                    dta_lo[a] = rc
+                b_z[a] = bz
+            # Rows: theirs, then the private auxiliary eliminated into the row's other entries.
             gx[:] = 0.0
-            _scatter_rows(rho, blk, coef, d, gx)
-            for a in range(na):  # then the shared ones
+            for r in range(nr):
+                rho_r = 0.0
+                if hi_on[r]:
+                    rc = t_hi[r] * l_hi[r]
+                    if phase == 1:
+                        rc += dt_hi[r] * dl_hi[r] - target
+                    rc_hi[r] = rc
+                    rho_r += w_hi[r] * r_hi[r] - rc / t_hi[r]
+                if lo_on[r]:
+                    rc = t_lo[r] * l_lo[r]
+                    if phase == 1:
+                        rc += dt_lo[r] * dl_lo[r] - target
+                    rc_lo[r] = rc
+                    rho_r -= w_lo[r] * r_lo[r] - rc / t_lo[r]
+                si, zi = s_idx[r], z_idx[r]
+                if zi >= 0:
+                    b_z[zi] -= z_coef[r] * rho_r
+                    rho_r += w_sum[r] * z_coef[r] / h_aux[zi] * b_z[zi]
+                if si >= 0:
+                    b_z[si] -= s_coef[r] * rho_r
+                rho[r] = rho_r
+                for b in range(2):
+                    c0 = blk[r, b]
+                    if c0 >= 0:
+                        for k in range(d):
+                            gx[c0 + k] += rho_r * coef[r, b, k]
+            for a in shared:
                 c0 = s_blk[a]
-                if c0 >= 0:
-                    for k in range(d):
-                        gx[c0 + k] += w_shared[a, k] * b_z[a] / h_aux[a]
+                for k in range(d):
+                    gx[c0 + k] += w_shared[a, k] * b_z[a] / h_aux[a]
             b_u[:] = -r_du - t_mat.T @ gx
             _cholesky_solve(lower, b_u, du)
             dx = t_mat @ du
-            for a in range(na):
+            for a in shared:
                 c0 = s_blk[a]
-                if c0 >= 0:
-                    acc = b_z[a]
-                    for k in range(d):
-                        acc -= w_shared[a, k] * dx[c0 + k]
-                    dz[a] = acc / h_aux[a]
-            # The row changes without the private auxiliaries (dg), then those.
+                acc = b_z[a]
+                for k in range(d):
+                    acc -= w_shared[a, k] * dx[c0 + k]
+                dz[a] = acc / h_aux[a]
+            for a in free:
+                dz[a] = b_z[a] / h_aux[a]
+            # Rows: their change, the private auxiliary's, the multipliers' and slacks' steps.
+            alpha = 1.0
+            s0, s1, s2 = 0.0, 0.0, 0.0
             for r in range(nr):
                 acc = 0.0
                 for b in range(2):
@@ -324,50 +341,53 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                     if c0 >= 0:
                         for k in range(d):
                             acc += coef[r, b, k] * dx[c0 + k]
-                if s_idx[r] >= 0:
-                    acc += s_coef[r] * dz[s_idx[r]]
+                si, zi = s_idx[r], z_idx[r]
+                if si >= 0:
+                    acc += s_coef[r] * dz[si]
+                if zi >= 0:
+                    dz[zi] = (b_z[zi] - w_sum[r] * z_coef[r] * acc) / h_aux[zi]
+                    acc += z_coef[r] * dz[zi]
                 dg[r] = acc
-            for a in range(na):
-                r = z_row[a]
-                if s_blk[a] < 0:
-                    if r >= 0:
-                        dz[a] = (b_z[a] - (w_hi[r] + w_lo[r]) * z_coef[r] * dg[r]) / h_aux[a]
-                    else:
-                        dz[a] = b_z[a] / h_aux[a]
-            for r in range(nr):
-                if z_idx[r] >= 0:
-                    dg[r] += z_coef[r] * dz[z_idx[r]]
-            for r in range(nr):
                 if hi_on[r]:
-                    dl_hi[r] = w_hi[r] * (dg[r] + r_hi[r]) - rc_hi[r] / t_hi[r]
-                    dt_hi[r] = -(rc_hi[r] + t_hi[r] * dl_hi[r]) / l_hi[r]
-                else:
-                    dl_hi[r], dt_hi[r] = 0.0, 0.0
+                    dl = w_hi[r] * (acc + r_hi[r]) - rc_hi[r] / t_hi[r]
+                    dt = -(rc_hi[r] + t_hi[r] * dl) / l_hi[r]
+                    dl_hi[r], dt_hi[r] = dl, dt
+                    alpha = _side_step(t_hi[r], dt, l_hi[r], dl, alpha)
+                    s0 += t_hi[r] * l_hi[r]
+                    s1 += t_hi[r] * dl + l_hi[r] * dt
+                    s2 += dt * dl
                 if lo_on[r]:
-                    dl_lo[r] = w_lo[r] * (-dg[r] + r_lo[r]) - rc_lo[r] / t_lo[r]
-                    dt_lo[r] = -(rc_lo[r] + t_lo[r] * dl_lo[r]) / l_lo[r]
-                else:
-                    dl_lo[r], dt_lo[r] = 0.0, 0.0
+                    dl = w_lo[r] * (-acc + r_lo[r]) - rc_lo[r] / t_lo[r]
+                    dt = -(rc_lo[r] + t_lo[r] * dl) / l_lo[r]
+                    dl_lo[r], dt_lo[r] = dl, dt
+                    alpha = _side_step(t_lo[r], dt, l_lo[r], dl, alpha)
+                    s0 += t_lo[r] * l_lo[r]
+                    s1 += t_lo[r] * dl + l_lo[r] * dt
+                    s2 += dt * dl
             for a in range(na):
                 if ahi_on[a]:
-                    dla_hi[a] = wa_hi[a] * (dz[a] + ra_hi[a]) - rca_hi[a] / ta_hi[a]
-                    dta_hi[a] = -(rca_hi[a] + ta_hi[a] * dla_hi[a]) / la_hi[a]
-                else:
-                    dla_hi[a], dta_hi[a] = 0.0, 0.0
+                    rc = dta_hi[a]
+                    dl = wa_hi[a] * (dz[a] + ra_hi[a]) - rc / ta_hi[a]
+                    dt = -(rc + ta_hi[a] * dl) / la_hi[a]
+                    dla_hi[a], dta_hi[a] = dl, dt
+                    alpha = _side_step(ta_hi[a], dt, la_hi[a], dl, alpha)
+                    s0 += ta_hi[a] * la_hi[a]
+                    s1 += ta_hi[a] * dl + la_hi[a] * dt
+                    s2 += dt * dl
                 if alo_on[a]:
-                    dla_lo[a] = wa_lo[a] * (-dz[a] + ra_lo[a]) - rca_lo[a] / ta_lo[a]
-                    dta_lo[a] = -(rca_lo[a] + ta_lo[a] * dla_lo[a]) / la_lo[a]
-                else:
-                    dla_lo[a], dta_lo[a] = 0.0, 0.0
-            alpha = min(_max_step(t_hi, dt_hi, hi_on), _max_step(t_lo, dt_lo, lo_on),
-                        _max_step(l_hi, dl_hi, hi_on), _max_step(l_lo, dl_lo, lo_on),
-                        _max_step(ta_hi, dta_hi, ahi_on), _max_step(ta_lo, dta_lo, alo_on),
-                        _max_step(la_hi, dla_hi, ahi_on), _max_step(la_lo, dla_lo, alo_on))
+                    rc = dta_lo[a]
+                    dl = wa_lo[a] * (-dz[a] + ra_lo[a]) - rc / ta_lo[a]
+                    dt = -(rc + ta_lo[a] * dl) / la_lo[a]
+                    dla_lo[a], dta_lo[a] = dl, dt
+                    alpha = _side_step(ta_lo[a], dt, la_lo[a], dl, alpha)
+                    s0 += ta_lo[a] * la_lo[a]
+                    s1 += ta_lo[a] * dl + la_lo[a] * dt
+                    s2 += dt * dl
         step = min(1.0, _STEP_TO_BOUNDARY * alpha)
-        u += step * du
-        z += step * dz
-        g += step * dg
+        for k in range(nu):
+            u[k] += step * du[k]
         for r in range(nr):
+            g[r] += step * dg[r]
             if hi_on[r]:
                 t_hi[r] += step * dt_hi[r]
                 l_hi[r] += step * dl_hi[r]
@@ -375,6 +395,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                 t_lo[r] += step * dt_lo[r]
                 l_lo[r] += step * dl_lo[r]
         for a in range(na):
+            z[a] += step * dz[a]
             if ahi_on[a]:
                 ta_hi[a] += step * dta_hi[a]
                 la_hi[a] += step * dla_hi[a]
