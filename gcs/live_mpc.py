@@ -113,6 +113,10 @@ def live_controller(config: MpcConfig, n: int) -> EventTriggeredMpc:
 def _serve(conn: Connection, config: MpcConfig, n: int) -> None:
     """The planner process: one EventTriggeredMpc, answering each request in turn."""
     controller = live_controller(config, n)
+    if config.qp_backend == "ipm":  # load the compiled solver now, not in the first step
+        from .control.mpc_ipm import warm_up
+
+        warm_up()
     conn.send("ready")
     while True:
         try:

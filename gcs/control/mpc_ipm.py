@@ -93,8 +93,10 @@ class CondensedIpm:
         nr = self.gen_rows.size
         blk = np.full((nr, 2), -1, dtype=np.int64)
         aux_rows: dict[int, list[int]] = {}
+        by_row = np.argsort(rows, kind="stable")
+        bounds = np.searchsorted(rows[by_row], np.arange(lay.m + 1))
         for ri, r in enumerate(self.gen_rows):
-            rc = cols[rows == r]
+            rc = cols[by_row[bounds[r]:bounds[r + 1]]]
             starts = sorted({int(c) // d * d for c in rc if c < nx})
             if len(starts) > 2:
                 raise ControlError(f"ipm: row {r} touches more than two steps")
@@ -199,11 +201,12 @@ class CondensedIpm:
         s_coef, z_coef = np.zeros((n, nr)), np.zeros((n, nr))
         s_coef[:, self._s_dest] = a_vals[:, self._s_nz]
         z_coef[:, self._z_dest] = a_vals[:, self._z_nz]
-        rlo = np.maximum(lo[:, self.gen_rows], -_INF)
-        rhi = np.minimum(hi[:, self.gen_rows], _INF)
+        # C order throughout: numba compiles (and caches) one version per array layout.
+        rlo = np.ascontiguousarray(np.maximum(lo[:, self.gen_rows], -_INF))
+        rhi = np.ascontiguousarray(np.minimum(hi[:, self.gen_rows], _INF))
         # Auxiliary bounds: a row c z in [l, u] is z in [l / c, u / c] (swapped for c < 0).
         alo, ahi = np.full((n, na), -_INF), np.full((n, na), _INF)
-        c = a_vals[:, self._bnd_nz]
+        c = np.ascontiguousarray(a_vals[:, self._bnd_nz])
         blo, bhi = lo[:, self._bnd_row] / c, hi[:, self._bnd_row] / c
         alo[:, self._bnd_aux] = np.maximum(np.where(c > 0, blo, bhi), -_INF)
         ahi[:, self._bnd_aux] = np.minimum(np.where(c > 0, bhi, blo), _INF)
@@ -211,9 +214,9 @@ class CondensedIpm:
             u = np.zeros((n, nu))
             z = np.clip(np.zeros((n, na)), alo, ahi)
         else:
-            u = np.array(x0[:, 2 * nu:nx], dtype=float)
-            z = np.array(x0[:, nx:], dtype=float)
-        u, z = np.nan_to_num(u), np.nan_to_num(z)
+            u = np.array(x0[:, 2 * nu:nx], dtype=float, order="C")
+            z = np.array(x0[:, nx:], dtype=float, order="C")
+        u, z = np.nan_to_num(u, copy=False), np.nan_to_num(z, copy=False)
         lam_row, lam_aux = np.zeros((n, nr)), np.zeros((n, na))
         status, iterations = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
         st = self.settings
