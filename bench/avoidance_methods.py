@@ -101,7 +101,8 @@ class GuideField:
     path-distance field (Dijkstra on an 8-connected 0.5 m grid over the arena; cells within
     r_uav + CTRL_MARGIN_M + 0.2 m of a static cylinder cost 40x, a 1 m band around that up to 3x,
     so paths keep off the cylinders and pass only gaps the generator's sanity rule calls open).
-    A UAV's guide direction is the negative gradient of its goal's field, bilinearly interpolated;
+    A UAV's guide direction is the negative gradient of its goal's field, bilinearly interpolated
+    (outside the arena: the field at the nearest point of it plus the distance there, see _interp);
     within 1.5 m of the goal it is the straight line. Moving obstacles and other UAVs are NOT in
     it: avoiding them is what the methods are compared on."""
 
@@ -144,12 +145,20 @@ class GuideField:
         self.shape = shape
 
     def _interp(self, field: np.ndarray, pos: np.ndarray, gi: np.ndarray) -> np.ndarray:
-        fx = np.clip((pos[:, 0] - self.x0) / self.cell_m, 0, self.shape[0] - 1.001)
-        fy = np.clip((pos[:, 1] - self.y0) / self.cell_m, 0, self.shape[1] - 1.001)
+        """The field at pos, bilinear on the grid. Beyond the grid (the arena) it goes on as the
+        straight way back: the value at the nearest grid point plus the distance to it. Clipped
+        alone, the field would be flat outside, so a UAV pushed out of the arena (by a moving
+        obstacle, or cutting a corner) was steered along the wall outside and then away for good
+        (ties among the 32 headings); now the field rises outward and leads it back in."""
+        lo = np.array([self.x0, self.y0])
+        inside = np.clip(pos, lo, lo + (np.array(self.shape) - 1) * self.cell_m)
+        beyond = np.linalg.norm(pos - inside, axis=1)
+        fx = np.clip((inside[:, 0] - self.x0) / self.cell_m, 0, self.shape[0] - 1.001)
+        fy = np.clip((inside[:, 1] - self.y0) / self.cell_m, 0, self.shape[1] - 1.001)
         i, j = fx.astype(int), fy.astype(int)
         tx, ty = fx - i, fy - j
         return ((1 - tx) * (1 - ty) * field[gi, i, j] + tx * (1 - ty) * field[gi, i + 1, j]
-                + (1 - tx) * ty * field[gi, i, j + 1] + tx * ty * field[gi, i + 1, j + 1])
+                + (1 - tx) * ty * field[gi, i, j + 1] + tx * ty * field[gi, i + 1, j + 1]) + beyond
 
     def query(self, pos: np.ndarray, gi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) path distance to goal gi and (n, 2) unit guide direction at pos (arena frame).

@@ -87,3 +87,19 @@ def test_bad_input_is_refused_with_a_message(tmp_path: Path, capsys) -> None:
     with pytest.raises(bench_avoidance.ScenarioError, match="starts and goals"):
         bench_avoidance.campaign_from_json({**_one_scene([]), "scenes": [{"starts": [[0, 0]], "goals": [],
                                                                           "rounds": {"count": 1, "seed": 0}}]})
+
+
+def test_the_guide_leads_a_uav_outside_the_arena_back_in() -> None:
+    import numpy as np
+
+    from bench.avoidance_methods import GuideField
+    from bench.avoidance_scenes import ARENA
+
+    goal = np.array([[25.0, 0.0]])
+    guide = GuideField(np.zeros((0, 3)), goal, ARENA, 0.4)
+    # 7 m beyond the y = 20 wall, level with the goal: the way is straight back (-y); a field clipped
+    # at the wall is flat out there and sent the UAV on along +y, away for good.
+    dist, unit = guide.query(np.array([[25.0, 27.0], [-40.0, 0.0]]), np.array([0, 0]))
+    np.testing.assert_allclose(unit[0], [0.0, -1.0], atol=0.2)
+    np.testing.assert_allclose(unit[1], [1.0, 0.0], atol=0.2)
+    np.testing.assert_allclose(dist, [27.0, 65.0], atol=1.0)

@@ -196,6 +196,19 @@ def test_event_trigger_fires_on_exactly_its_conditions() -> None:
     assert _reasons(always, *at) == ("always",)
 
 
+def test_a_moving_obstacle_is_checked_a_full_horizon_ahead_past_the_plan_end() -> None:
+    trig = EventTrigger(dt_s=0.2, min_remaining_steps=3)
+    plan = _straight_plan()  # ends at x = 4.0; at offset 2 eight steps are left, continued at 2 m/s past them
+    at = (plan, 2, plan[0][2], plan[1][2])
+    # Crosses the axis at x = 4.6 two seconds from now: clear of the rest of the plan, not of its continuation.
+    crossing = Obstacles(pos_m=np.array([[4.6, 10.0]]), radius_m=np.array([1.0]), vel_mps=np.array([[0.0, -5.0]]),
+                         margin_m=0.3)
+    assert _reasons(trig, *at, obstacles=crossing) == ("obstacle",)
+    # A static obstacle beyond the plan's end waits for the next plan (it sees it a full horizon ahead).
+    beyond = Obstacles(pos_m=np.array([[5.6, 0.0]]), radius_m=np.array([0.3]), margin_m=0.3)
+    assert _reasons(trig, *at, obstacles=beyond) == ()
+
+
 def _two_uav_scene(trigger_always: bool) -> tuple[EventTriggeredMpc, float, float, np.ndarray]:
     trig = EventTrigger(dt_s=CFG.dt_s, pair_margin_m=CFG.pair_margin_m, min_remaining_steps=6, always=trigger_always)
     ctl = EventTriggeredMpc(CFG, 2, trig)

@@ -25,6 +25,8 @@ class EventTrigger:
     'uav_conflict' (eq 38: ||p_i^pred - p_j^plan|| - d_safe^uav_ij <= 0 for another UAV's
     published plan, d_safe^uav_ij = r_i + r_j + pair margin; the paper's "g >= 0 fires" sign
     would fire on every conflict-FREE pair, so the conflict side is taken).
+    Against a MOVING obstacle eq 37 is checked a full horizon ahead (the plan continued at its
+    final velocity past its end), not only on the rest of the plan.
     Additions (not in the paper): 'no_plan', 'plan_exhausted' (fewer than min_remaining_steps
     inputs left, so the plan still looks far enough ahead when it is replaced),
     'state_deviation' (|p - p_plan| > pos_tol_m or |v - v_plan| > vel_tol_mps: the vehicle is
@@ -79,15 +81,22 @@ def trigger_batch(trigger: EventTrigger, config: MpcConfig, has_plan: BoolArray,
     if obstacles is not None and obstacles.count and live.any():
         now = obstacles.at[0]
         reach = reach_m(config, vel, pos.shape[1])
-        drift = hor * trigger.dt_s * (np.linalg.norm(now.vel_mps, axis=1) + np.maximum(now.radius_rate_mps, 0.0))
+        speed = np.linalg.norm(now.vel_mps, axis=1) + np.maximum(now.radius_rate_mps, 0.0)
+        drift = hor * trigger.dt_s * speed
         ball = reach + rad + float(np.max(now.radius_m + now.margin_m + drift)) + 1e-9
         live_idx = np.flatnonzero(live)
         ii, oo = ball_pairs(pos[live_idx, :2], ball[live_idx], now.pos_m[:, :2])
         ii = live_idx[ii]
         if ii.size:
-            d_pred, _ = obstacles.distance(ahead[ii], oo)  # (pairs, H+1): the plan ahead vs the obstacle then
+            # Against a moving obstacle the plan is checked a full horizon ahead, continued at its
+            # final velocity past its end (as other UAVs see it, EventTriggeredMpc._published):
+            # a half-used plan looks only H/2 steps ahead, too short to sidestep an obstacle that
+            # closes at up to twice v_max, which then showed up only in the next plan, too late.
+            tail = np.maximum(idx - hor, 0)[..., None] * trigger.dt_s * plan_vel[:, hor][:, None]
+            d_pred, _ = obstacles.distance((ahead + tail)[ii], oo)  # (pairs, H+1): the plan ahead vs the obstacle then
             g = now.margin_m[oo, None] + rad[ii, None] - d_pred  # eq 37 fires at g >= 0
-            hit = np.any(valid[ii] & (g >= 0.0), axis=1)
+            checked = valid[ii] | (speed[oo] > 0.0)[:, None]
+            hit = np.any(checked & (g >= 0.0), axis=1)
             out["obstacle"][ii[hit]] = True
     ci, cj = candidates
     sel = live[ci] & (ci != cj)
