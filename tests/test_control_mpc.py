@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -40,7 +42,7 @@ def _fly(cfg: MpcConfig, pos: np.ndarray, goal: np.ndarray, obs: Obstacles, step
 
 
 def test_osqp_matches_scipy_on_the_mpc_qp() -> None:
-    cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=1, slots=3,
+    cfg = MpcConfig(dt_s=0.2, horizon=5, a_max_mps2=3.0, v_max_mps=4.0, sqp_iterations=1, slots=3, qp_backend="osqp",
                     osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 200000, "polishing": True})
     seen: list[tuple[QpProblem, QpResult]] = []
     mpc = DcbfMpc(cfg, observer=lambda prob, warm, ans, uavs: seen.append((prob, ans)))
@@ -64,8 +66,10 @@ class _Observed:
         return p.p_upper(), p.q, p.a, p.l, p.u
 
 
-def test_fixed_sparsity_one_setup_per_batch_bucket_and_norm_limits() -> None:
-    mpc = DcbfMpc(CFG)
+@pytest.mark.parametrize(("backend", "setups"), [("osqp", 3), ("ipm", 1)])
+def test_fixed_sparsity_one_setup_per_batch_bucket_and_norm_limits(backend: str, setups: int) -> None:
+    # OSQP sets up once per batch bucket (a block-diagonal QP); ipm once per layout.
+    mpc = DcbfMpc(replace(CFG, qp_backend=backend))
     rng = np.random.default_rng(4)
     for n in (1, 3, 3, 4, 1, 3):  # buckets 1, 3, 4
         pos = rng.uniform(-5, 5, (n, 2))
@@ -74,7 +78,7 @@ def test_fixed_sparsity_one_setup_per_batch_bucket_and_norm_limits() -> None:
         # |u| <= a_max and |v| <= v_max as norms (the inscribed polygon), not per axis.
         assert np.linalg.norm(res.u_mps2, axis=2).max() <= 3.0 + 1e-6
         assert np.linalg.norm(res.vel_mps[:, 1:], axis=2).max() <= 4.0 + 1e-2
-    assert mpc.setup_count == 3
+    assert mpc.setup_count == setups
 
 
 def test_reaches_goal_around_static_obstacle_without_entering_the_margin() -> None:
@@ -96,7 +100,7 @@ def test_3d_capped_cylinder_and_moving_obstacle() -> None:
 
 
 def test_cluster_block_problem_equals_separate_problems() -> None:
-    cfg = MpcConfig(dt_s=0.2, horizon=12, a_max_mps2=3.0, v_max_mps=4.0,
+    cfg = MpcConfig(dt_s=0.2, horizon=12, a_max_mps2=3.0, v_max_mps=4.0, qp_backend="osqp",
                     osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100000})
     pos = np.array([[0.0, 0.0], [0.0, 5.0], [3.0, -6.0]])
     vel = np.array([[1.0, 0.0], [0.5, -0.5], [0.0, 1.0]])
@@ -260,7 +264,8 @@ def test_per_uav_solves_equal_the_block_problem() -> None:
     goal = np.array([[20.0, 0.0], [20.0, 6.0], [18.0, -4.0]])
     out = []
     for each in (False, True):
-        cfg = MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=each, osqp_settings=tight)
+        cfg = MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=each, qp_backend="osqp",
+                        osqp_settings=tight)
         mpc = DcbfMpc(cfg)
         res = mpc.solve(pos, vel, goal, 0.4, obstacles=OBSTACLE)
         assert res.success
@@ -350,7 +355,7 @@ def test_a_qp_the_backend_does_not_converge_on_is_rescued_by_the_other() -> None
     goal = np.array([[20.0, 0.0], [20.0, 6.0]])
     plans, answers = [], []
     for cfg in (MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=True,
-                          osqp_settings={"max_iter": 2}, qp_rescue_backend="piqp"),
+                          qp_backend="osqp", osqp_settings={"max_iter": 2}, qp_rescue_backend="piqp"),
                 MpcConfig(dt_s=0.2, horizon=10, a_max_mps2=3.0, v_max_mps=4.0, per_uav_solves=True,
                           qp_backend="piqp")):
         mpc = DcbfMpc(cfg, observer=lambda prob, warm, ans, uavs: answers.append(ans))

@@ -110,3 +110,22 @@ def test_the_cost_matrix_it_is_given_may_be_the_upper_triangle_or_the_full_matri
     full = sp.csc_matrix(upper + sp.triu(upper, 1).T)
     a, b = CondensedIpm(lay, upper), CondensedIpm(lay, full)
     assert np.array_equal(a.p_x, b.p_x) and np.array_equal(a.pa, b.pa)
+
+
+def test_the_observer_sees_each_uavs_qp_with_its_answer() -> None:
+    # bench qp --record and the QP tests observe the MPC's QPs; ipm batches them, the observer
+    # still gets one per UAV, each a QP of its own whose answer is that QP's optimum.
+    from gcs.control.qp import make_solver
+
+    seen = []
+    cfg = MpcConfig(dt_s=0.2, horizon=6, slots=3, a_max_mps2=3.0, v_max_mps=4.0, qp_backend="ipm", sqp_iterations=1)
+    mpc = DcbfMpc(cfg, observer=lambda prob, warm, ans, uavs: seen.append((prob, ans, uavs)))
+    pos = np.array([[0.0, 0.0], [0.0, 3.0], [2.0, -3.0]])
+    mpc.solve(pos, np.zeros((3, 2)), pos + [15.0, 0.0], 0.4,
+              obstacles=Obstacles(pos_m=np.array([[5.0, 0.0]]), radius_m=np.array([1.0])))
+    assert len(seen) >= 3 and all(uavs == 1 for _, _, uavs in seen)
+    ref = make_solver("piqp", {"eps_abs": 1e-10, "eps_rel": 1e-10})
+    for prob, ans, _ in seen:
+        assert ans.success and prob.violation(ans.x) < 1e-6
+        best = prob.objective(ref.solve(prob).x)
+        assert abs(prob.objective(ans.x) - best) <= 1e-5 * max(1.0, abs(best))

@@ -46,7 +46,8 @@ class MpcConfig:
     sqp_iterations: int = 2
     sqp_tol_m: float = 0.3
     retry_slack_m: float | None = 0.01  # plans needing more slack are re-tried from other guesses
-    per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block
+    per_uav_solves: bool = False  # one small QP per UAV (on one persistent solver) instead of one block;
+    # ipm always solves each UAV's QP on its own (a batch in one compiled call)
     qp_backend: str = "osqp"  # one of MPC_BACKENDS: osqp, daqp, piqp or ipm (see bench qp)
     qp_rescue_backend: str | None = None  # re-solves a QP qp_backend did not converge on (its own settings)
     osqp_settings: Mapping[str, Any] = field(default_factory=dict)  # on top of mpc_solver's, for osqp

@@ -110,9 +110,26 @@ class MpcQpSolver:
             viol = np.maximum(lo[late] - z, 0.0) + np.maximum(z - hi[late], 0.0)
             ok[np.flatnonzero(late)[viol.max(axis=1) >= _LOOSE_VIOLATION]] = False
         self.qp_count += q.shape[0]
+        if self.observer is not None:
+            self._observe_each(lay, q, lo, hi, a_vals, x0, ans)
         words = set(ans.status)
         summary = "solved" if words == {"solved"} else ", ".join(sorted(words))
         return BatchAnswer(ok, ans.x, ans.y, int(ans.iterations.sum()), ans.solve_time_s, summary)
+
+    def _observe_each(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
+                      x0: FloatArray, ans: Any) -> None:
+        """The observer sees each UAV's QP of an ipm batch as its own (the batch's time shared out)."""
+        key = (lay.d, 1)
+        if key not in self._p_cache:
+            self._p_cache[key] = sp.triu(self._cost(lay), format="csc")
+        share = ans.solve_time_s / max(q.shape[0], 1)
+        for i in range(q.shape[0]):
+            a = lay.block_a(1)
+            a.data = a_vals[i].copy()
+            prob = QpProblem(self._p_cache[key], q[i].copy(), a, lo[i].copy(), hi[i].copy())
+            res = QpResult(success=ans.status[i] == "solved", status=ans.status[i],
+                           iterations=int(ans.iterations[i]), solve_time_s=share, x=ans.x[i], y=ans.y[i])
+            self.observer(prob, (x0[i].copy(), np.zeros(lay.m)), res, 1)
 
     def _solve_each(self, lay: QpLayout, q: FloatArray, lo: FloatArray, hi: FloatArray, a_vals: FloatArray,
                     x0: FloatArray, y0: FloatArray) -> BatchAnswer:
