@@ -199,8 +199,9 @@ def backend_solver(backend: str, condensed: bool) -> QpSolver:
         return make_solver(backend, mpc_settings(backend))
     if condensed:
         raise SystemExit("bench qp: the ipm backend solves the MPC's own QPs, not --condensed ones")
-    from gcs.control.mpc_ipm import LayoutQpSolver
+    from gcs.control.mpc_ipm import LayoutQpSolver, warm_up
 
+    warm_up()  # load the compiled solver first: once per process, not a cost of any QP
     return LayoutQpSolver(_campaign_layout()[1], mpc_settings(backend))
 
 

@@ -106,9 +106,11 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         count += int(hi_on[r]) + int(lo_on[r])
     for a in range(na):
         count += int(ahi_on[a]) + int(alo_on[a])
-    # Auxiliaries in no row (solved by their own bounds and cost within the same steps) and shared ones.
+    # The rows with a bound (a row without is no constraint: an unused slot, or one screened out).
+    act = np.flatnonzero(hi_on | lo_on)
+    # Auxiliaries in no such row (solved by their own bounds and cost within the same steps), shared ones.
     in_row = np.zeros(na, dtype=np.bool_)
-    for r in range(nr):
+    for r in act:
         if z_idx[r] >= 0:
             in_row[z_idx[r]] = True
     free = np.flatnonzero(~in_row & (s_blk < 0))
@@ -121,7 +123,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
     l_hi, l_lo = np.zeros(nr), np.zeros(nr)
     ta_hi, ta_lo = np.ones(na), np.ones(na)
     la_hi, la_lo = np.zeros(na), np.zeros(na)
-    for r in range(nr):
+    for r in act:
         if hi_on[r]:
             t_hi[r] = max(rhi[r] - g[r], 1.0)
             l_hi[r] = 1.0
@@ -159,7 +161,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
     while True:
         # Rows, then auxiliaries: residuals, complementarity, weights.
         rp, gap = 0.0, 0.0
-        for r in range(nr):
+        for r in act:
             lam, wsum = 0.0, 0.0
             if hi_on[r]:
                 r_hi[r] = g[r] + t_hi[r] - rhi[r]
@@ -200,7 +202,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         gx[:] = 0.0
         h_x[:] = 0.0
         w_shared[:] = 0.0
-        for r in range(nr):
+        for r in act:
             lam = lam_row[r]
             si, zi = s_idx[r], z_idx[r]
             wr = w_sum[r]
@@ -290,7 +292,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                 b_z[a] = bz
             # Rows: theirs, then the private auxiliary eliminated into the row's other entries.
             gx[:] = 0.0
-            for r in range(nr):
+            for r in act:
                 rho_r = 0.0
                 if hi_on[r]:
                     rc = t_hi[r] * l_hi[r]
@@ -334,7 +336,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
             # Rows: their change, the private auxiliary's, the multipliers' and slacks' steps.
             alpha = 1.0
             s0, s1, s2 = 0.0, 0.0, 0.0
-            for r in range(nr):
+            for r in act:
                 acc = 0.0
                 for b in range(2):
                     c0 = blk[r, b]
@@ -386,7 +388,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         step = min(1.0, _STEP_TO_BOUNDARY * alpha)
         for k in range(nu):
             u[k] += step * du[k]
-        for r in range(nr):
+        for r in act:
             g[r] += step * dg[r]
             if hi_on[r]:
                 t_hi[r] += step * dt_hi[r]
@@ -405,7 +407,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         if not np.all(np.isfinite(u)):
             status = FAILED
             break
-    for r in range(nr):
+    for r in act:
         lam_row[r] = l_hi[r] - l_lo[r]
     for a in range(na):
         lam_aux[a] = la_hi[a] - la_lo[a]
