@@ -338,7 +338,8 @@ class MpcMethod(NoneMethod):
 
 def mpc_config(uav: dict) -> MpcConfig:
     tune = {"horizon": 15, "w_track": 0.1, "w_terminal": 0.5, "w_vel": 1.0, "slack_linear": 1e4,
-            "slack_quadratic": 1e3, "per_uav_solves": True, "backoff_m": 0.03,
+            "slack_quadratic": 1e3, "per_uav_solves": True, "backoff_m": 0.03, "qp_backend": "ipm",
+            # for MPC_TUNE='{"qp_backend": "osqp"}' (the campaign's backend before ipm)
             "osqp_settings": {"eps_abs": 3e-3, "eps_rel": 3e-3, "adaptive_rho_interval": 25},
             **json.loads(os.environ.get("MPC_TUNE", "{}"))}
     return MpcConfig(dt_s=DT_S, a_max_mps2=uav["a_max_mps2"], v_max_mps=uav["v_max_mps"],
