@@ -4,6 +4,8 @@ the bookkeeping on plain numbers, then an emulated vehicle whose LOCAL_POSITION_
 from __future__ import annotations
 
 import asyncio
+import contextlib
+from collections.abc import AsyncIterator
 
 import pytest
 from pymavlink.dialects.v20 import common as m
@@ -21,6 +23,20 @@ def _feed(w: StreamWatch, until_s: float, hz: float, kinds=("LOCAL_POSITION_NED"
         if abs((t * 10) % 10) < 1e-9:
             w.observe(3, "HEARTBEAT", t)
         t = round(t + 1.0 / hz, 9)
+
+
+@contextlib.asynccontextmanager
+async def _station(sim, streams: str = "px4", listener=None) -> AsyncIterator[GroundControl]:
+    """A ground station on the emulator's GCS port, its one vehicle heard (closed afterwards)."""
+    gcs = GroundControl()
+    if listener is not None:
+        gcs.subscribe(listener)
+    try:
+        await gcs.connect(f"udpin://127.0.0.1:{sim.gcs_port}", streams=streams)
+        await gcs.wait_for_vehicles(1, timeout_s=60.0)
+        yield gcs
+    finally:
+        await gcs.close()
 
 
 def test_a_stopped_stream_is_asked_for_again_at_its_rate_and_a_silent_vehicle_is_left_alone():
@@ -65,12 +81,12 @@ def test_a_stream_far_faster_than_wanted_is_asked_down_and_one_wanted_off_stays_
 def test_the_lean_profile_slows_an_emulated_vehicles_streams(tmp_path):
     with run_sim(tmp_path, vehicles=1) as sim:
         async def scenario() -> dict[str, float]:
-            gcs = GroundControl()
             counts: dict[str, int] = {}
-            gcs.subscribe(lambda _s, msg: counts.__setitem__(msg.get_type(), counts.get(msg.get_type(), 0) + 1))
-            try:
-                await gcs.connect(f"udpin://127.0.0.1:{sim.gcs_port}", streams="lean")
-                await gcs.wait_for_vehicles(1, timeout_s=60.0)
+
+            def count(_s, msg) -> None:
+                counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+
+            async with _station(sim, streams="lean", listener=count) as gcs:
                 deadline = gcs.now() + 20.0
                 while gcs.streams.slowdowns < len(STREAM_PROFILES["lean"]):
                     assert gcs.now() < deadline, f"only {gcs.streams.slowdowns} streams asked down"
@@ -80,8 +96,6 @@ def test_the_lean_profile_slows_an_emulated_vehicles_streams(tmp_path):
                 t0 = gcs.now()
                 await asyncio.sleep(4.0)
                 return {kind: n / (gcs.now() - t0) for kind, n in counts.items()}
-            finally:
-                await gcs.close()
 
         rates = asyncio.run(scenario())
     for kind, hz in STREAM_PROFILES["lean"].items():
@@ -95,10 +109,7 @@ def test_the_lean_profile_slows_an_emulated_vehicles_streams(tmp_path):
 def test_local_position_switched_off_comes_back(tmp_path):
     with run_sim(tmp_path, vehicles=1) as sim:
         async def scenario() -> tuple[float, int]:
-            gcs = GroundControl()
-            try:
-                await gcs.connect(f"udpin://127.0.0.1:{sim.gcs_port}")
-                await gcs.wait_for_vehicles(1, timeout_s=60.0)
+            async with _station(sim) as gcs:
                 v = gcs.vehicle(1)
                 deadline = gcs.now() + 10.0
                 while gcs.streams.streams.get((1, "LOCAL_POSITION_NED")) is None or \
@@ -115,8 +126,6 @@ def test_local_position_switched_off_comes_back(tmp_path):
                     assert gcs.now() < deadline, "LOCAL_POSITION_NED did not come back"
                     await asyncio.sleep(0.1)
                 return gcs.now() - stopped_at, gcs.streams.requests
-            finally:
-                await gcs.close()
 
         gap_s, requests = asyncio.run(scenario())
     assert requests >= 1
