@@ -31,7 +31,7 @@ import numpy as np
 
 from .control.barrier import Obstacles
 from .control.consensus import Limits
-from .control.mpc import EventTrigger, EventTriggeredMpc, MpcConfig
+from .control.mpc import EventTrigger, EventTriggeredMpc, MpcConfig, StallDetour
 from .errors import GcsError
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,8 @@ def live_controller(config: MpcConfig, n: int) -> EventTriggeredMpc:
     trigger = EventTrigger(dt_s=config.dt_s, pair_margin_m=config.pair_margin_m,
                            min_remaining_steps=max(1, config.horizon // 2), pos_tol_m=LIVE_POS_TOL_M,
                            vel_tol_mps=LIVE_VEL_TOL_MPS)
-    return EventTriggeredMpc(config, n, trigger=trigger)
+    # A UAV held still behind a cylinder square on its formation's path turns right (StallDetour).
+    return EventTriggeredMpc(config, n, trigger=trigger, stall_detour=StallDetour())
 
 
 def _serve(conn: Connection, config: MpcConfig, n: int) -> None:

@@ -15,6 +15,7 @@ from gcs.control.mpc import (
     EventTrigger,
     EventTriggeredMpc,
     MpcConfig,
+    StallDetour,
     Traffic,
     rollout,
     trigger_batch,
@@ -213,9 +214,10 @@ def test_a_moving_obstacle_is_checked_a_full_horizon_ahead_past_the_plan_end() -
     assert _reasons(trig, *at, obstacles=beyond) == ()
 
 
-def _two_uav_scene(trigger_always: bool) -> tuple[EventTriggeredMpc, float, float, np.ndarray]:
-    trig = EventTrigger(dt_s=CFG.dt_s, pair_margin_m=CFG.pair_margin_m, min_remaining_steps=6, always=trigger_always)
-    ctl = EventTriggeredMpc(CFG, 2, trig)
+def _two_uav_scene(trigger_always: bool, cfg: MpcConfig = CFG,
+                   detour: StallDetour | None = None) -> tuple[EventTriggeredMpc, float, float, np.ndarray]:
+    trig = EventTrigger(dt_s=cfg.dt_s, pair_margin_m=cfg.pair_margin_m, min_remaining_steps=6, always=trigger_always)
+    ctl = EventTriggeredMpc(cfg, 2, trig, stall_detour=detour)
     pos = np.array([[0.0, 0.0], [10.0, -10.0]])
     vel = np.zeros((2, 2))
     goal = np.array([[20.0, 0.0], [10.0, 10.0]])
@@ -228,12 +230,25 @@ def _two_uav_scene(trigger_always: bool) -> tuple[EventTriggeredMpc, float, floa
     return ctl, min_pair, min_obs, pos
 
 
+def test_a_uav_held_square_in_front_of_a_cylinder_turns_right_and_gets_past() -> None:
+    # UAV 1 flies from (10, -10) to (10, 10) straight through the cylinder's centre line (x = 10):
+    # the barrier balances the carrot's pull exactly, and an exact QP solver (ipm) keeps it there.
+    exact = replace(CFG, qp_backend="ipm")
+    stuck, _, _, end = _two_uav_scene(False, exact)
+    assert stuck.trigger_counts["stalled"] == 0 and np.linalg.norm(end[1] - [10.0, 10.0]) > 0.5
+    freed, pair, obs, end = _two_uav_scene(False, exact, StallDetour())
+    assert freed.trigger_counts["stalled"] >= 1
+    assert pair >= 0.0 and obs >= 0.0
+    assert np.allclose(end, [[20.0, 0.0], [10.0, 10.0]], atol=0.2)
+
+
 def test_event_triggering_cuts_solves_and_stays_safe() -> None:
     lazy, pair_l, obs_l, end_l = _two_uav_scene(False)
     eager, pair_e, obs_e, end_e = _two_uav_scene(True)
     assert eager.solve_count >= 90
     assert lazy.solve_count < eager.solve_count / 3
     assert set(lazy.trigger_counts) <= {"no_plan", "plan_exhausted", "uav_conflict", "obstacle", "state_deviation"}
+    assert lazy.trigger_counts["stalled"] == 0  # no StallDetour given
     assert lazy.trigger_counts["no_plan"] == 2 and lazy.uav_solve_count >= lazy.solve_count
     for p, o, end in ((pair_l, obs_l, end_l), (pair_e, obs_e, end_e)):
         assert p >= 0.0 and o >= 0.0

@@ -48,10 +48,10 @@ mpc_solver (the QP solves), mpc_planner (DcbfMpc: SQP, re-tries, fallback), mpc_
 and mpc_cluster (EventTriggeredMpc). This module is the public entry.
 """
 
-from .mpc_cluster import ControlStep, EventTriggeredMpc
+from .mpc_cluster import ControlStep, EventTriggeredMpc, StallDetour
 from .mpc_model import MpcConfig, MpcResult, Traffic, brake_plan, rollout
 from .mpc_planner import DcbfMpc
 from .mpc_trigger import TRIGGER_REASONS, EventTrigger, trigger_batch
 
 __all__ = ["TRIGGER_REASONS", "ControlStep", "DcbfMpc", "EventTrigger", "EventTriggeredMpc", "MpcConfig", "MpcResult",
-           "Traffic", "brake_plan", "rollout", "trigger_batch"]
+           "StallDetour", "Traffic", "brake_plan", "rollout", "trigger_batch"]

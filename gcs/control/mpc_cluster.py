@@ -24,6 +24,38 @@ Reference = FloatArray | Callable[[IntArray], FloatArray]
 
 
 @dataclass(frozen=True)
+class StallDetour:
+    """Breaks the DCBF-MPC's deadlocks: a UAV held still short of its goal (head-on against
+    another UAV, or square in front of a cylinder: the barriers balance the pull of the reference
+    exactly, so an exact QP solver keeps it there for good) turns its reference to the right for
+    a while, and the pair, or the UAV and the cylinder, come apart the same way (every UAV turns
+    right). Right is a positive rotation from the first horizontal axis towards the second (from
+    north towards east)."""
+
+    speed_mps: float = 0.25  # slower than this ...
+    distance_m: float = 1.0  # ... while farther than this from its goal ...
+    steps: int = 5  # ... for this many steps in a row: stalled
+    detour_steps: int = 10  # its reference then turns by angle_rad for this many steps
+    angle_rad: float = float(np.pi / 3)
+
+    def __post_init__(self) -> None:
+        if self.speed_mps <= 0 or self.distance_m < 0 or self.steps < 1 or self.detour_steps < 1:
+            raise ControlError("need speed_mps > 0, distance_m >= 0, steps >= 1 and detour_steps >= 1")
+        if not 0 < abs(self.angle_rad) < np.pi:
+            raise ControlError("need 0 < |angle_rad| < pi")
+
+    def turn(self, about: FloatArray, points: FloatArray) -> FloatArray:
+        """points (n, ..., d) turned by angle_rad about (n, d) in the horizontal plane."""
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        centre = about.reshape(about.shape[0], *([1] * (points.ndim - 2)), about.shape[1])
+        rel = points - centre
+        out = points.copy()
+        out[..., 0] = centre[..., 0] + c * rel[..., 0] - s * rel[..., 1]
+        out[..., 1] = centre[..., 1] + s * rel[..., 0] + c * rel[..., 1]
+        return out
+
+
+@dataclass(frozen=True)
 class ControlStep:
     u_mps2: FloatArray  # (n, d) inputs to apply now
     fired: BoolArray  # (n,) which UAVs' triggers fired
@@ -62,7 +94,8 @@ class EventTriggeredMpc:
     checked, solved nor published. `observer` sees every QP solved (see DcbfMpc)."""
 
     def __init__(self, config: MpcConfig, n_uav: int, trigger: EventTrigger | None = None,
-                 max_waves: int = 8, continuous_replan: bool = False, observer: QpObserver | None = None) -> None:
+                 max_waves: int = 8, continuous_replan: bool = False, observer: QpObserver | None = None,
+                 stall_detour: StallDetour | None = None) -> None:
         if n_uav < 1 or max_waves < 1:
             raise ControlError("n_uav and max_waves must be >= 1")
         self.config, self.n_uav, self.max_waves = config, n_uav, max_waves
@@ -84,6 +117,9 @@ class EventTriggeredMpc:
         self.steps = 0
         self.fallback_count = 0
         self.slack_plans = 0  # plans that had to relax a D-CBF row (s > 1 cm)
+        self.stall_detour = stall_detour  # None: no deadlock breaking
+        self._slow_steps = np.zeros(n_uav, dtype=np.int64)
+        self._detour_left = np.zeros(n_uav, dtype=np.int64)
 
     @property
     def solve_count(self) -> int:
@@ -145,7 +181,17 @@ class EventTriggeredMpc:
             ref = np.asarray(ref_pos_m, dtype=float)[idx]
         warm = None if self._dual is None else self._dual[idx]
         start_pos, start_vel = start
-        res = self.mpc.solve(start_pos[idx], start_vel[idx], goal[idx], rad[idx], obstacles=obstacles,
+        goal_idx = goal[idx]
+        turning = np.flatnonzero(self._detour_left[idx] > 0)
+        if turning.size and self.stall_detour is not None:
+            about = start_pos[idx[turning]]
+            if ref is None:  # the carrot runs straight at the goal: turn the goal
+                goal_idx = goal_idx.copy()
+                goal_idx[turning] = self.stall_detour.turn(about, goal_idx[turning][:, None])[:, 0]
+            else:
+                ref = ref.copy()
+                ref[turning] = self.stall_detour.turn(about, ref[turning])
+        res = self.mpc.solve(start_pos[idx], start_vel[idx], goal_idx, rad[idx], obstacles=obstacles,
                              traffic=Traffic(pub[act], rad[act], where[act]), u_prev_mps2=self._u_last[idx],
                              ref_pos_m=ref, guess_pos_m=pub[idx], guess_u_mps2=self._shifted_u(idx, d),
                              warm_dual=warm)
@@ -177,6 +223,19 @@ class EventTriggeredMpc:
         start_pos[keep] = self._plan_pos[keep, self._offset[keep]]
         start_vel[keep] = self._plan_vel[keep, self._offset[keep]]
         return start_pos, start_vel
+
+    def _stalls(self, pos: FloatArray, vel: FloatArray, goal: FloatArray, on: BoolArray) -> BoolArray:
+        """(n,) UAVs that start a detour now (see StallDetour); counts the slow steps of the rest."""
+        rule = self.stall_detour
+        if rule is None:
+            return np.zeros(pos.shape[0], dtype=bool)
+        slow = (on & (self._detour_left == 0) & (np.linalg.norm(vel, axis=1) < rule.speed_mps)
+                & (np.linalg.norm(goal - pos, axis=1) > rule.distance_m))
+        self._slow_steps = np.where(slow, self._slow_steps + 1, 0)
+        start = self._slow_steps >= rule.steps
+        self._slow_steps[start] = 0
+        self._detour_left[start] = rule.detour_steps + 1  # this step's plan included
+        return start
 
     def _conflicted(self, pos: FloatArray, vel: FloatArray, rad: FloatArray, ci: IntArray, cj: IntArray) -> BoolArray:
         """(n,) UAVs i whose published plan comes within the pair distance of a plan of j < i."""
@@ -219,6 +278,7 @@ class EventTriggeredMpc:
         predicted = None if obstacles is None else self.mpc.predicted_obstacles(obstacles)
         masks = trigger_batch(self.trigger, self.config, self._has_plan, self._offset, plan_pos, plan_vel, pos,
                               vel, rad, predicted, self._published(pos, vel), cand, on)
+        masks["stalled"] = self._stalls(pos, vel, goal, on)
         names = [r for r in TRIGGER_REASONS if masks[r].any()]
         for r in names:
             self.trigger_counts[r] += int(masks[r].sum())
@@ -260,5 +320,6 @@ class EventTriggeredMpc:
             ref_v[has] = self._plan_vel[has, np.minimum(k, hor)]
             self._offset[has] = np.where(self._offset[has] >= 0, self._offset[has] + 1, self._offset[has])
         self._u_last = u
+        self._detour_left = np.maximum(self._detour_left - 1, 0)
         self.steps += 1
         return ControlStep(u, fired, reasons, tuple(results), ref_p, ref_v, braking, ahead)

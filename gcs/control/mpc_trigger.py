@@ -12,7 +12,8 @@ from .geometry import ball_pairs
 from .mpc_model import MpcConfig, reach_m
 from .safety import BoolArray
 
-TRIGGER_REASONS = ("no_plan", "always", "plan_exhausted", "state_deviation", "obstacle", "uav_conflict")
+# "stalled" is set by EventTriggeredMpc itself (see StallDetour), not by trigger_batch.
+TRIGGER_REASONS = ("no_plan", "always", "plan_exhausted", "state_deviation", "obstacle", "uav_conflict", "stalled")
 
 
 @dataclass(frozen=True)
