@@ -92,6 +92,19 @@ def _side_step(t, dt, lam, dlam, alpha):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _side_direction(w, resid, change, rc, t, lam, alpha, gap_terms):
+    """One bound's multiplier and slack steps, given the change of its constrained value:
+    (dlam, dt, alpha shrunk to keep both positive); gap_terms (3,) += the terms of the
+    complementarity gap after a step alpha (constant, linear, quadratic in alpha)."""
+    dlam = w * (change + resid) - rc / t
+    dt = -(rc + t * dlam) / lam
+    gap_terms[0] += t * lam
+    gap_terms[1] += t * dlam + lam * dt
+    gap_terms[2] += dt * dlam
+    return dlam, dt, _side_step(t, dt, lam, dlam, alpha)
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, rlo, rhi, s_blk, pa, qa, alo, ahi,
                u, z, pairs, d, max_iter, eps_primal, eps_dual, eps_gap, lam_row, lam_aux):
     """One QP; u and z hold the start and receive the answer, lam_row / lam_aux the duals
@@ -269,10 +282,10 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
         # Predictor (sigma 0), then the corrector on the same factorisation.
         alpha = 1.0
         target = 0.0
-        s0, s1, s2 = 0.0, 0.0, 0.0  # gap after a step alpha: s0 + alpha s1 + alpha^2 s2
+        gap_terms = np.zeros(3)  # gap after a step alpha: [0] + alpha [1] + alpha^2 [2]
         for phase in range(2):
             if phase == 1:
-                gap_aff = s0 + alpha * s1 + alpha * alpha * s2
+                gap_aff = gap_terms[0] + alpha * gap_terms[1] + alpha * alpha * gap_terms[2]
                 target = (gap_aff / max(gap, 1e-300)) ** 3 * mu
             # Auxiliaries: their right-hand sides -r_d - (W r - rc / t) over their bounds.
             for a in range(na):
@@ -335,7 +348,7 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                 dz[a] = b_z[a] / h_aux[a]
             # Rows: their change, the private auxiliary's, the multipliers' and slacks' steps.
             alpha = 1.0
-            s0, s1, s2 = 0.0, 0.0, 0.0
+            gap_terms[:] = 0.0
             for r in act:
                 acc = 0.0
                 for b in range(2):
@@ -351,40 +364,18 @@ def _solve_one(t_mat, qc, c_u, x_off, blk, coef, s_idx, s_coef, z_idx, z_coef, r
                     acc += z_coef[r] * dz[zi]
                 dg[r] = acc
                 if hi_on[r]:
-                    dl = w_hi[r] * (acc + r_hi[r]) - rc_hi[r] / t_hi[r]
-                    dt = -(rc_hi[r] + t_hi[r] * dl) / l_hi[r]
-                    dl_hi[r], dt_hi[r] = dl, dt
-                    alpha = _side_step(t_hi[r], dt, l_hi[r], dl, alpha)
-                    s0 += t_hi[r] * l_hi[r]
-                    s1 += t_hi[r] * dl + l_hi[r] * dt
-                    s2 += dt * dl
+                    dl_hi[r], dt_hi[r], alpha = _side_direction(w_hi[r], r_hi[r], acc, rc_hi[r], t_hi[r], l_hi[r],
+                                                                alpha, gap_terms)
                 if lo_on[r]:
-                    dl = w_lo[r] * (-acc + r_lo[r]) - rc_lo[r] / t_lo[r]
-                    dt = -(rc_lo[r] + t_lo[r] * dl) / l_lo[r]
-                    dl_lo[r], dt_lo[r] = dl, dt
-                    alpha = _side_step(t_lo[r], dt, l_lo[r], dl, alpha)
-                    s0 += t_lo[r] * l_lo[r]
-                    s1 += t_lo[r] * dl + l_lo[r] * dt
-                    s2 += dt * dl
-            for a in range(na):
+                    dl_lo[r], dt_lo[r], alpha = _side_direction(w_lo[r], r_lo[r], -acc, rc_lo[r], t_lo[r], l_lo[r],
+                                                                alpha, gap_terms)
+            for a in range(na):  # dta_* hold the bounds' rc (set above)
                 if ahi_on[a]:
-                    rc = dta_hi[a]
-                    dl = wa_hi[a] * (dz[a] + ra_hi[a]) - rc / ta_hi[a]
-                    dt = -(rc + ta_hi[a] * dl) / la_hi[a]
-                    dla_hi[a], dta_hi[a] = dl, dt
-                    alpha = _side_step(ta_hi[a], dt, la_hi[a], dl, alpha)
-                    s0 += ta_hi[a] * la_hi[a]
-                    s1 += ta_hi[a] * dl + la_hi[a] * dt
-                    s2 += dt * dl
+                    dla_hi[a], dta_hi[a], alpha = _side_direction(wa_hi[a], ra_hi[a], dz[a], dta_hi[a], ta_hi[a],
+                                                                  la_hi[a], alpha, gap_terms)
                 if alo_on[a]:
-                    rc = dta_lo[a]
-                    dl = wa_lo[a] * (-dz[a] + ra_lo[a]) - rc / ta_lo[a]
-                    dt = -(rc + ta_lo[a] * dl) / la_lo[a]
-                    dla_lo[a], dta_lo[a] = dl, dt
-                    alpha = _side_step(ta_lo[a], dt, la_lo[a], dl, alpha)
-                    s0 += ta_lo[a] * la_lo[a]
-                    s1 += ta_lo[a] * dl + la_lo[a] * dt
-                    s2 += dt * dl
+                    dla_lo[a], dta_lo[a], alpha = _side_direction(wa_lo[a], ra_lo[a], -dz[a], dta_lo[a], ta_lo[a],
+                                                                  la_lo[a], alpha, gap_terms)
         step = min(1.0, _STEP_TO_BOUNDARY * alpha)
         for k in range(nu):
             u[k] += step * du[k]
